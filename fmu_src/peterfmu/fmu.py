@@ -1,0 +1,208 @@
+"""The FMI 2.0 co-simulation slave: a thin shell over :func:`peterfmu.model.assemble`.
+
+No physics lives here. At initialization the slave reads its parameters,
+validates them against the parameter table, assembles the linear model and
+precomputes the exact zero-order-hold transition matrices; each ``do_step``
+is then one matrix-vector product per state (see :mod:`peterfmu.statespace`).
+
+The variables and their units, bounds and descriptions are generated from the
+parameter table; :meth:`PendulumSlave.to_xml` adds what pythonfmu 0.7.0 leaves
+out (units, min/max, UnitDefinitions and ModelStructure/InitialUnknowns).
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from xml.etree.ElementTree import Element, SubElement
+
+import numpy as np
+from pythonfmu import Boolean, DefaultExperiment, Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
+from pythonfmu.enums import Fmi2Status
+
+from . import __version__
+from .effects import resolve
+from .model import INPUT_UNITS, INPUTS, OUTPUT_UNITS, OUTPUTS, assemble
+from .parameters import ParameterError, Values, table
+from .statespace import Stepper
+
+BUILD_CONFIG = "peterfmu_build.json"
+"""File in the FMU's resources folder naming the effects built in (written by ``peterfmu build``)."""
+
+# SI base-unit exponents of every unit the FMUs use (FMI 2.0 UnitDefinitions)
+_UNITS = {
+    "m": dict(m=1), "kg": dict(kg=1), "rad": dict(rad=1), "kg.m2": dict(kg=1, m=2),
+    "N.m/rad": dict(kg=1, m=2, s=-2, rad=-1), "N/m": dict(kg=1, s=-2), "m/s2": dict(m=1, s=-2),
+    "m/s": dict(m=1, s=-1), "rad/s": dict(rad=1, s=-1), "N": dict(kg=1, m=1, s=-2),
+    "N.m": dict(kg=1, m=2, s=-2), "s": dict(s=1), "N.s/m": dict(kg=1, s=-1),
+    "N.m.s/rad": dict(kg=1, m=2, s=-1, rad=-1),
+}
+
+
+def _start_of(p, values):
+    return values[p.name] if p.name in values else p.default
+
+
+class PendulumSlave(Fmi2Slave):
+    """Base of the SinglePendulum and DoublePendulum FMUs (set ``MODEL``)."""
+
+    MODEL = "single"
+    author = "peterfmu developers"
+    license = "MIT"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.version = __version__
+        self.description = (f"PETER torsion pendulum, {self.MODEL} model (peterfmu {__version__}): "
+                            "linearized rigid-body dynamics, exact zero-order-hold stepping")
+        self.default_experiment = DefaultExperiment(start_time=0.0, stop_time=1000.0, step_size=0.04)
+        config = self._read_config()
+        self._effects = resolve(config.get("effects", []), config.get("effect_files", []),
+                                base=Path(self.resources) if self.resources else None)
+        self._rows = table(self.MODEL) + [r for e in self._effects for r in e.params]
+        defaults = Values(self.MODEL, {}, extra=tuple(r for e in self._effects for r in e.params)).values
+        self._set_by_host: set[str] = set()
+        for p in self._rows:
+            setattr(self, p.name, _start_of(p, defaults))
+            var_cls = Boolean if p.kind == "bool" else Real
+            self.register_variable(var_cls(
+                p.name, causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed,
+                description=p.description + (f" (follows {p.derived} unless set)" if p.derived else ""),
+                setter=self._setter(p.name)))
+        self._u = np.zeros(len(INPUTS))
+        self._y = np.zeros(len(OUTPUTS))
+        for i, name in enumerate(INPUTS):
+            self.register_variable(Real(name, causality=Fmi2Causality.input, variability=Fmi2Variability.continuous,
+                                        description=f"{'force' if name[0] == 'F' else 'torque'} on the TM along "
+                                                    f"{name[-1]} (inertial frame)",
+                                        getter=lambda i=i: self._u[i], setter=self._input_setter(i)))
+        for i, name in enumerate(OUTPUTS):
+            what = "cube centre displacement" if i < 3 else "small rotation of the TM"
+            self.register_variable(Real(name, causality=Fmi2Causality.output, variability=Fmi2Variability.continuous,
+                                        description=f"{what} along/about {'xyz'[i % 3]}, from equilibrium",
+                                        getter=lambda i=i: self._y[i]))
+        self.peterfmu_error = False
+        self.register_variable(Boolean(
+            "peterfmu_error", causality=Fmi2Causality.local, variability=Fmi2Variability.discrete,
+            description="true after a rejected call (bad parameter, input or step size); the log says why"))
+        self._stepper = None
+        self._C = None
+
+    # --- variables -------------------------------------------------------------------------------
+    def _setter(self, name):
+        def set_value(value):
+            setattr(self, name, value)
+            self._set_by_host.add(name)
+        return set_value
+
+    def _input_setter(self, i):
+        def set_value(value):
+            self._u[i] = value
+        return set_value
+
+    def _read_config(self) -> dict:
+        if not self.resources:
+            return {}
+        path = Path(self.resources) / BUILD_CONFIG
+        return json.loads(path.read_text()) if path.exists() else {}
+
+    # --- FMI calls --------------------------------------------------------------------------------
+    def _reject(self, message):
+        """Log ``message`` at error status and raise the flag that the binary shim turns into
+        fmi2Error (pythonfmu would turn a Python exception into fmi2Fatal)."""
+        self.log(f"{self.instance_name}: {message}", Fmi2Status.error)
+        self.peterfmu_error = True
+        return False
+
+    def exit_initialization_mode(self):
+        self.peterfmu_error = False
+        overrides = {p.name: getattr(self, p.name) for p in self._rows
+                     if not p.derived or p.name in self._set_by_host}
+        try:
+            values = Values(self.MODEL, overrides, extra=tuple(r for e in self._effects for r in e.params))
+            lin = assemble(self.MODEL, values, self._effects)
+        except ParameterError as err:
+            self._reject(str(err))
+            return
+        except Exception as err:  # an unforeseen failure must still be an fmi2Error, not a fatal one
+            self._reject(f"initialization failed: {err!r}")
+            return
+        A, B, C, _ = lin.state_space()
+        v = values.values
+        x0 = np.zeros(A.shape[0])
+        n = len(lin.coordinates)
+        for k, coord in enumerate(lin.coordinates):
+            base, _, body = coord.partition("_")
+            prefix = "a_" if body == "a" else ""
+            x0[k] = v[f"{prefix}{base}_start"]
+            x0[n + k] = v[f"{prefix}{base}_dot_start"]
+        self._stepper = Stepper(A, B, x0)
+        self._C = C
+        self._y = C @ x0
+
+    def do_step(self, current_time, step_size):
+        self.peterfmu_error = False
+        if self._stepper is None:
+            return self._reject("do_step called before a successful initialization")
+        if not (step_size >= 0 and math.isfinite(step_size)):
+            return self._reject(f"communication step size = {step_size!r} s: allowed a finite step >= 0")
+        if not np.all(np.isfinite(self._u)):
+            bad = [f"{n} = {u!r}" for n, u in zip(INPUTS, self._u) if not math.isfinite(u)]
+            return self._reject(f"input {', '.join(bad)} at t = {current_time} s: allowed finite values")
+        self._y = self._C @ self._stepper.step(self._u, step_size)
+        return True
+
+    # --- FMU state: the model's own state vector, not only the registered variables --------------
+    def _get_fmu_state(self):
+        state = super()._get_fmu_state()
+        if self._stepper is not None:
+            state["_x"] = self._stepper.x.tolist()
+        state["_u"] = self._u.tolist()
+        state["_y"] = self._y.tolist()
+        return state
+
+    def _set_fmu_state(self, state):
+        state = dict(state)
+        x, u, y = state.pop("_x", None), state.pop("_u", None), state.pop("_y", None)
+        super()._set_fmu_state(state)
+        if x is not None and self._stepper is not None:
+            self._stepper.x = np.array(x, dtype=float)
+        if u is not None:
+            self._u[:] = u
+        if y is not None:
+            self._y[:] = y
+
+    # --- modelDescription.xml ----------------------------------------------------------------------
+    def to_xml(self, model_options=dict()) -> Element:
+        root = super().to_xml(model_options)
+        rows = {p.name: p for p in self._rows}
+        units = {**{n: u for n, u in zip(INPUTS, INPUT_UNITS)}, **{n: u for n, u in zip(OUTPUTS, OUTPUT_UNITS)}}
+        used = set()
+        for sv in root.iter("ScalarVariable"):
+            name = sv.get("name")
+            real = sv.find("Real")
+            if real is None:
+                continue
+            row = rows.get(name)
+            unit = row.unit if row else units.get(name)
+            if unit and unit != "1":
+                real.set("unit", unit)
+                used.add(unit)
+            if row is not None:
+                real.set("min", f"{row.lower:.16g}")
+                real.set("max", f"{row.upper:.16g}")
+        # UnitDefinitions come right after the CoSimulation element (FMI 2.0 schema order)
+        unit_defs = Element("UnitDefinitions")
+        for unit in sorted(used):
+            u = SubElement(unit_defs, "Unit", name=unit)
+            SubElement(u, "BaseUnit", {k: str(e) for k, e in _UNITS[unit].items()})
+        children = list(root)
+        pos = [i for i, c in enumerate(children) if c.tag == "CoSimulation"][0] + 1
+        root.insert(pos, unit_defs)
+        # outputs are "calculated" from the start parameters: list them as InitialUnknowns
+        structure = root.find("ModelStructure")
+        outputs = structure.find("Outputs")
+        initial = SubElement(structure, "InitialUnknowns")
+        for unknown in outputs:
+            SubElement(initial, "Unknown", index=unknown.get("index"))
+        return root

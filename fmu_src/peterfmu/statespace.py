@@ -1,0 +1,101 @@
+"""Exact zero-order-hold stepping of ``x' = A x + B u``.
+
+For an input held constant over a step h the state after the step is exactly
+
+    x(t + h) = Phi(h) x(t) + Gamma(h) u,   Phi = e^{A h},  Gamma = int_0^h e^{A s} ds B,
+
+both read off one matrix exponential of the augmented matrix [[A, B], [0, 0]] h
+(Van Loan 1978). No ODE solver and no tolerance is involved: a run with 1 s
+steps and one with 0.04 s steps agree to round-off at common times.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import expm
+
+STEP_DIGITS = 12
+"""Significant digits kept of a step size for the transition-matrix cache: hosts
+pass ``h = t_next - t`` with round-off, which must not trigger a new expm."""
+
+
+def zoh(A: np.ndarray, B: np.ndarray, h: float):
+    """Transition matrices of one zero-order-hold step.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        System matrix [1/s].
+    B : ndarray, shape (n, m)
+        Input matrix.
+    h : float
+        Step [s], >= 0.
+
+    Returns
+    -------
+    Phi : ndarray, shape (n, n)
+    Gamma : ndarray, shape (n, m)
+    """
+    n, m = B.shape
+    aug = np.zeros((n + m, n + m))
+    aug[:n, :n] = A * h
+    aug[:n, n:] = B * h
+    e = expm(aug)
+    return e[:n, :n].copy(), e[:n, n:].copy()
+
+
+class Stepper:
+    """State of ``x' = A x + B u`` advanced exactly over steps of any size.
+
+    The transition matrices are cached per step size, with the step rounded to
+    :data:`STEP_DIGITS` significant digits (so a host's round-off in h reuses the
+    cache entry and the rounded step is what is integrated).
+
+    Parameters
+    ----------
+    A, B : ndarray
+        State-space matrices.
+    x0 : ndarray, optional
+        Initial state (zeros by default).
+    max_cached : int
+        Step sizes kept in the cache.
+    """
+
+    def __init__(self, A, B, x0=None, max_cached: int = 8):
+        self.A = np.asarray(A, dtype=float)
+        self.B = np.asarray(B, dtype=float)
+        self.x = np.zeros(self.A.shape[0]) if x0 is None else np.array(x0, dtype=float)
+        self._cache: dict[float, tuple] = {}
+        self._max = max_cached
+        self.expm_count = 0
+
+    def matrices(self, h: float):
+        """(Phi, Gamma) for step ``h`` [s] from the cache, computing them once."""
+        key = float(f"{h:.{STEP_DIGITS - 1}e}")
+        hit = self._cache.get(key)
+        if hit is None:
+            if len(self._cache) >= self._max:
+                self._cache.pop(next(iter(self._cache)))
+            hit = self._cache[key] = zoh(self.A, self.B, key)
+            self.expm_count += 1
+        return hit
+
+    def step(self, u, h: float) -> np.ndarray:
+        """Advance by ``h`` [s] with input ``u`` held constant; returns the new state."""
+        phi, gamma = self.matrices(h)
+        self.x = phi @ self.x + gamma @ u
+        return self.x
+
+
+def simulate(A, B, C, x0, u, h: float) -> np.ndarray:
+    """Outputs ``C x`` at times 0, h, ..., N h for inputs ``u`` (shape (N, m)) held over each step.
+
+    Returns
+    -------
+    ndarray, shape (N + 1, p)
+    """
+    st = Stepper(A, B, x0)
+    u = np.atleast_2d(np.asarray(u, dtype=float))
+    ys = [C @ st.x]
+    for k in range(u.shape[0]):
+        ys.append(C @ st.step(u[k], h))
+    return np.array(ys)
