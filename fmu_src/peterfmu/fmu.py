@@ -39,6 +39,23 @@ _UNITS = {
 }
 
 
+_SLAVE_MODULE_DICT_REFS: list = []
+
+
+def keep_module_dict(namespace: dict) -> None:
+    """Hold one more reference to a slave module's globals (call it at the slave module's top level).
+
+    pythonfmu 0.7.0's binary (``findClass`` in PySlaveInstance.cpp) executes the slave file in the
+    module's dict and then calls Py_DECREF on that dict, a *borrowed* reference, once per
+    instantiation. The dict is then freed while the module still uses it: its memory is reused
+    (we found the instantiation kwargs in it), the next instantiation in the same process fails
+    with "module has no attribute 'SinglePendulum'" (fmi2Fatal), and interpreter shutdown can
+    abort with "corrupted double-linked list" (rc 134). Because findClass runs the file's code
+    before its stray decref, this call adds exactly the reference that the decref takes away.
+    """
+    _SLAVE_MODULE_DICT_REFS.append(namespace)
+
+
 def _start_of(p, values):
     return values[p.name] if p.name in values else p.default
 

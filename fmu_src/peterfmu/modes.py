@@ -75,15 +75,23 @@ def _name(coord: str) -> str:
     return name
 
 
-def normal_modes(lin: LinearModel) -> list[Mode]:
+def normal_modes(lin: LinearModel, l_c: float | None = None) -> list[Mode]:
     """Modes of ``lin`` (damping ignored), lowest frequency first.
 
     Solves K v = omega^2 M v (scipy.linalg.eigh, M symmetric positive definite).
+
+    Parameters
+    ----------
+    l_c : float, optional
+        Length [m] that turns the translations x, y, z into angles for the
+        channel amplitudes (default: the model's own y/theta swing arm).
     """
     w2, V = eigh(lin.K, lin.M)
     omega = np.sqrt(np.clip(w2, 0.0, None))
-    resp = np.abs(lin.Cq @ V) / np.where(omega > 0, omega, np.inf)
-    scale = resp.max(axis=1, keepdims=True)
+    if l_c is None:
+        l_c = abs(lin.Cq[1, lin.index(next(c for c in lin.coordinates if c.startswith("theta")))])
+    resp = np.abs(lin.Cq @ V) / np.array([l_c] * 3 + [1.0] * 3)[:, None]
+    scale = resp.max(axis=0, keepdims=True)
     rel = np.divide(resp, scale, out=np.zeros_like(resp), where=scale > 0)
     modes = []
     for k in range(len(w2)):

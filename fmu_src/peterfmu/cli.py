@@ -1,0 +1,143 @@
+"""The ``peterfmu`` command.
+
+Every user mistake (unknown parameter, value out of range, missing file) ends
+with one line on stderr that names the thing, its value and what is allowed,
+and exit status 2; never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .parameters import ParameterError, Values, parse_assignment, table
+
+EXIT_USAGE = 2
+
+
+class UserError(Exception):
+    """A mistake in the command line or the input files (printed without traceback)."""
+
+
+def _values(args, model=None) -> Values:
+    model = model or args.model
+    overrides = dict(parse_assignment(s, model) for s in (args.set or []))
+    if getattr(args, "paper_eq1", False):
+        overrides["paper_eq1"] = True
+    return Values(model, overrides)
+
+
+def _add_model_args(p, models=("single", "double")):
+    p.add_argument("--model", choices=models, default="single", help="1 soft DoF (single) or 2 soft DoF (double)")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="override a parameter of the table (repeatable), e.g. --set theta0=0.036")
+    p.add_argument("--paper-eq1", action="store_true", help="use the seed paper's eq. (1) (default: consistent)")
+
+
+def _fmt_modes(modes) -> str:
+    from .model import OUTPUTS
+    head = f"{'f [Hz]':>14}  {'mode':<18} {'tilt':>7}  " + " ".join(f"{o:>6}" for o in OUTPUTS)
+    lines = [head, "-" * len(head)]
+    for m in modes:
+        tilt = f"{m.tilt_deg:7.2f}" if m.tilt_deg is not None else " " * 7
+        chans = " ".join(f"{m.channels[o]:6.3f}" for o in OUTPUTS)
+        lines.append(f"{m.frequency_hz:14.9g}  {m.name:<18} {tilt}  {chans}")
+    return "\n".join(lines)
+
+
+def cmd_modes(args) -> int:
+    """Print the normal modes: frequency, name, swing tilt and relative amplitude per channel."""
+    from .model import assemble
+    from .modes import closed_forms, normal_modes
+
+    values = _values(args)
+    lin = assemble(args.model, values)
+    modes = normal_modes(lin)
+    if args.json:
+        out = {"model": args.model, "convention": "paper_eq1" if values["paper_eq1"] else "consistent",
+               "modes": [m.as_dict() for m in modes]}
+        if args.model == "single":
+            out["closed_forms_hz"] = closed_forms(values.values)
+        print(json.dumps(out, indent=1))
+        return 0
+    conv = "the seed paper's eq. (1)" if values["paper_eq1"] else "consistent linearization"
+    print(f"{args.model} model, {conv}; channel columns: amplitude of each observable in the mode, "
+          "x, y, z as angles seen from P1, relative to the mode's largest")
+    print(_fmt_modes(modes))
+    if args.model == "single":
+        cf = closed_forms(values.values)
+        print("closed forms (ideal pendulum): " + ", ".join(f"{k} {v:.9g} Hz" for k, v in cf.items()))
+    return 0
+
+
+def cmd_params(args) -> int:
+    """Print the parameter table (Markdown with --markdown)."""
+    rows = table(args.model)
+    if args.markdown:
+        print("| name | default | unit | allowed | description | source |")
+        print("|---|---|---|---|---|---|")
+        for p in rows:
+            default = p.derived if p.derived else p.default
+            print(f"| `{p.name}` | {default} | {p.unit} | {p.allowed()} | {p.description} | {p.source} |")
+        return 0
+    for p in rows:
+        default = p.derived if p.derived else p.default
+        print(f"{p.name:<16} {default!s:<12} {p.unit:<9} {p.allowed():<24} {p.description}")
+    return 0
+
+
+def cmd_build(args) -> int:
+    """Build the FMUs into --out."""
+    from .build import build_fmus
+
+    for f in build_fmus(args.out, models=args.models, effects=args.effect or (), effect_files=args.effect_file or ()):
+        print(f"wrote {f}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """The main job: build the FMUs, print the eigenfrequency tables, check the FMU against them."""
+    from .demo import run_demo
+
+    return run_demo(args.out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="peterfmu", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("modes", help="eigenfrequencies, mode names and channel amplitudes")
+    _add_model_args(p)
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_modes)
+
+    p = sub.add_parser("params", help="the parameter table")
+    p.add_argument("--model", choices=("single", "double"), default="single")
+    p.add_argument("--markdown", action="store_true")
+    p.set_defaults(func=cmd_params)
+
+    p = sub.add_parser("build", help="build SinglePendulum.fmu and DoublePendulum.fmu")
+    p.add_argument("--out", default="build", help="destination folder (default build/)")
+    p.add_argument("--models", nargs="+", choices=("single", "double"), default=["single", "double"])
+    p.add_argument("--effect", action="append", help="effect built into the FMUs (repeatable)")
+    p.add_argument("--effect-file", action="append", help="a Python file defining an Effect subclass")
+    p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("demo", help="main job: build, eigenfrequency tables, FMU check")
+    p.add_argument("--out", default="build")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ParameterError, UserError, FileNotFoundError) as err:
+        print(f"peterfmu {args.command}: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

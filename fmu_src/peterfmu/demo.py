@@ -1,0 +1,61 @@
+"""The main job: build the FMUs, print the eigenfrequency tables, check the FMUs with fmpy."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .build import FMU_NAMES, build_fmus
+from .cli import _fmt_modes
+from .fmusim import measure_lines, run_fmu
+from .model import assemble
+from .modes import closed_forms, normal_modes
+from .parameters import Values
+
+PAPER_ANGLES = {"theta0": 0.036, "eta0": -0.0084}
+"""Misalignment the seed paper fits to its 1-DoF data [rad]."""
+
+
+def run_demo(out="build") -> int:
+    out = Path(out)
+    for f in build_fmus(out):
+        print(f"wrote {f}")
+    print("\n== SinglePendulum, ideal (no misalignment) ==")
+    print(_fmt_modes(normal_modes(assemble("single"))))
+    cf = closed_forms(Values("single").values)
+    print("closed forms: " + ", ".join(f"{k} {v:.6g} Hz" for k, v in cf.items()))
+    print("note: the paper quotes a bounce at 8.8 Hz; its own kappa_b and m give "
+          f"{cf['bounce']:.3f} Hz")
+    for paper in (True, False):
+        conv = "seed paper eq. (1)" if paper else "consistent linearization"
+        modes = normal_modes(assemble("single", dict(PAPER_ANGLES, paper_eq1=paper)))
+        split = (modes[2].frequency_hz - modes[1].frequency_hz) * 1e3
+        print(f"\n== SinglePendulum, theta0 = 36 mrad, eta0 = -8.4 mrad, {conv}: "
+              f"swing split {split:.4g} mHz ==")
+        print(_fmt_modes(modes))
+    print("\n== DoublePendulum (crossbar released) ==")
+    print(_fmt_modes(normal_modes(assemble("double"))))
+
+    failures = 0
+    print("\n== FMU check: fmpy runs, lines estimated from the outputs vs the eigenproblem ==")
+    start = {"theta_start": 1e-5, "eta_start": 2e-5, "phi_start": 1e-4, "delta_start": 1e-7}
+    for model in ("single", "double"):
+        expected = [m.frequency_hz for m in normal_modes(assemble(model))]
+        if model == "single":  # the ideal swing doublet is degenerate: one line
+            expected = [expected[0], expected[1], expected[3]]
+        sv = dict(start)
+        if model == "double":
+            sv.update({"a_phi_start": 1e-4, "a_theta_start": 1e-6, "a_delta_start": 1e-8})
+        t, y = run_fmu(out / f"{FMU_NAMES[model]}.fmu", sv, stop_time=2000.0, step=0.04)
+        chk = measure_lines(y, 25.0, expected)
+        fit_ok = chk.relative_residual < 1e-9
+        failures += not fit_ok
+        print(f"  {FMU_NAMES[model]}: the fitted lines leave {chk.relative_residual:.1e} of the record "
+              f"unexplained ({'ok' if fit_ok else 'FAIL'}, tolerance 1e-9)")
+        for e, m, r in zip(chk.expected_hz, chk.measured_hz, chk.relative_error):
+            ok = abs(r) < 1e-8
+            failures += not ok
+            print(f"  {FMU_NAMES[model]:<15} expected {e:.10g} Hz  measured {m:.10g} Hz  "
+                  f"rel. error {r:+.1e}  {'ok' if ok else 'FAIL'} (tolerance 1e-8)")
+    print("\nFMU check:", "all lines within 1e-8" if not failures else f"{failures} line(s) off")
+    return 1 if failures else 0
