@@ -97,7 +97,7 @@ def _install_error_shim(fmu: Path, tmp: Path) -> None:
     headers = Path(fmpy.__file__).parent / "c-code"
     lib = tmp / f"{ident}.so"
     cmd = ["gcc", "-shared", "-fPIC", "-O2", f"-I{headers}", f'-DPETERFMU_INNER="{inner}"',
-           f"-DPETERFMU_ERROR_VR={vr}", str(src), "-o", str(lib), "-ldl"]
+           f"-DPETERFMU_ERROR_VR={vr}", str(src), "-o", str(lib), "-ldl", "-lpthread"]
     try:
         subprocess.run(cmd, check=True, capture_output=True, text=True)
     except (OSError, subprocess.CalledProcessError) as err:

@@ -70,16 +70,25 @@ def cmd_modes(args) -> int:
     return 0
 
 
+def params_markdown() -> str:
+    """The whole parameter table as Markdown (the README's copy is checked against it)."""
+    from .parameters import PARAMETERS
+
+    lines = ["| name | default | unit | allowed | models | description | source |",
+             "|---|---|---|---|---|---|---|"]
+    for p in PARAMETERS.values():
+        default = p.derived if p.derived else p.default
+        lines.append(f"| `{p.name}` | {default} | {p.unit} | {p.allowed()} | {', '.join(p.models)} | "
+                     f"{p.description} | {p.source} |")
+    return "\n".join(lines)
+
+
 def cmd_params(args) -> int:
-    """Print the parameter table (Markdown with --markdown)."""
-    rows = table(args.model)
+    """Print the parameter table (all models, as Markdown, with --markdown)."""
     if args.markdown:
-        print("| name | default | unit | allowed | description | source |")
-        print("|---|---|---|---|---|---|")
-        for p in rows:
-            default = p.derived if p.derived else p.default
-            print(f"| `{p.name}` | {default} | {p.unit} | {p.allowed()} | {p.description} | {p.source} |")
+        print(params_markdown())
         return 0
+    rows = table(args.model)
     for p in rows:
         default = p.derived if p.derived else p.default
         print(f"{p.name:<16} {default!s:<12} {p.unit:<9} {p.allowed():<24} {p.description}")
@@ -137,6 +146,10 @@ def main(argv=None) -> int:
     except (ParameterError, UserError, FileNotFoundError) as err:
         print(f"peterfmu {args.command}: error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:  # output piped into head & co.
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

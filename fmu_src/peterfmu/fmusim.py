@@ -51,3 +51,56 @@ def measure_lines(y, fs: float, expected_hz) -> LineCheck:
     fit = fit_sinusoids(y, fs, expected)
     return LineCheck(expected, fit.frequencies_hz, fit.frequencies_hz / expected - 1,
                      fit.residual_rms / fit.signal_rms)
+
+
+class LogCollector:
+    """FMI callbacks that collect an FMU's log messages, alive for the whole process.
+
+    fmpy's native logger proxy (``fmpy.logging.addLoggerProxy``) keeps the Python
+    callback of the *last* callbacks it was given in one global. ``simulate_fmu(...,
+    logger=f)`` builds that callback inside the call and releases it on return, so any
+    FMU that logs afterwards in the same process (with fmpy's default callbacks too)
+    calls freed memory and crashes. Use one long-lived collector instead.
+    """
+
+    _instance = None
+
+    def __init__(self):
+        from ctypes import byref
+        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+        from fmpy.fmi1 import calloc, free
+        from fmpy.logging import addLoggerProxy
+
+        self.messages: list[tuple[str, int, str]] = []
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(self._log)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(byref(cb))
+        self.callbacks = cb
+
+    def _log(self, component, instance, status, category, message):
+        self.messages.append((instance.decode(), int(status), message.decode()))
+
+    @classmethod
+    def get(cls) -> "LogCollector":
+        """The process's collector (created once)."""
+        if cls._instance is None:
+            cls._instance = cls()
+        return cls._instance
+
+
+def slave(path, instance_name="instance", log: LogCollector | None = None):
+    """An instantiated fmpy FMU2Slave of ``path`` and its value references by name.
+
+    Pass a :class:`LogCollector` to receive the FMU's messages.
+    """
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+
+    md = read_model_description(str(path))
+    s = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(path)),
+                  modelIdentifier=md.coSimulation.modelIdentifier, instanceName=instance_name)
+    s.instantiate(callbacks=log.callbacks if log else None)
+    return s, {v.name: v.valueReference for v in md.modelVariables}

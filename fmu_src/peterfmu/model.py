@@ -167,7 +167,7 @@ def _gravity_hessian(model, q, p, v):
     return H
 
 
-def equilibrium(model: str, v: dict, tol: float = 1e-15, max_iter: int = 50) -> np.ndarray:
+def equilibrium(model: str, v: dict, tol: float = 1e-12, max_iter: int = 50) -> np.ndarray:
     """True static equilibrium of the nonlinear pendulum (all elongations 0 by the
     definition of l0), found by Newton's method on the potential's gradient.
 
@@ -186,7 +186,8 @@ def equilibrium(model: str, v: dict, tol: float = 1e-15, max_iter: int = 50) -> 
         hess = (_gravity_hessian(model, q, p, v) + springs)[np.ix_(free, free)]
         step = np.linalg.solve(hess, grad)
         q[free] -= step
-        if np.max(np.abs(step)) < tol:
+        if np.max(np.abs(step)) < tol:  # quadratic convergence: the next step is at round-off
+            q[free] -= np.linalg.solve(hess, (_gravity_gradient(model, q, p, v) + springs @ q)[free])
             break
     else:  # pragma: no cover - the potential is convex near the origin for allowed parameters
         raise ParameterError("no static equilibrium found near the untilted pendulum")

@@ -41,6 +41,11 @@ def _rz(a):
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
+def _cross(a, b):
+    """a x b for 3-vectors (numpy's cross is slow for single vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _rate_matrix(th, et):
     """Columns: the axes of theta', eta', phi' in w = th' ex + et' Rx ey + ph' Rx Ry ez."""
     rx = _rx(th)
@@ -91,7 +96,7 @@ class RigidPendulum:
     def _equilibrium(self):
         def horiz(a):
             return self._cm([a[0], a[1], 0.0, 0.0])[:2]
-        sol = fsolve(horiz, [0.0, 0.0], xtol=1e-15)
+        sol = fsolve(horiz, [0.0, 0.0], xtol=1e-14)
         return np.array([sol[0], sol[1], 0.0, 0.0])
 
     def rhs(self, t, y, force=None, torque=None):
@@ -102,22 +107,22 @@ class RigidPendulum:
         B = R @ self.R0
         Ic = B @ self.Ib @ B.T
         r = -(self.l0 + q[3]) * n + R @ self.c
-        v = -dd * n + np.cross(w, r)
+        v = -dd * n + _cross(w, r)
         P = _rate_matrix(q[0], q[1])
         F = np.zeros(3) if force is None else force
         tau = np.zeros(3) if torque is None else torque
         tau_twist = np.linalg.solve(P.T, np.array([0.0, 0.0, -self.kappa_t * q[2]]))
         # velocity-dependent part of the CM acceleration: a = -dd'' n + w' x r + a_rest
-        a_rest = -dd * np.cross(w, n) + np.cross(w, v)
-        rxn = np.cross(r, n)
+        a_rest = -dd * _cross(w, n) + _cross(w, v)
+        rxn = _cross(r, n)
         lhs = np.zeros((4, 4))
         lhs[:3, :3] = Ic + self.m * (r @ r * np.eye(3) - np.outer(r, r))
         lhs[:3, 3] = -self.m * rxn
         lhs[3, :3] = self.m * rxn
         lhs[3, 3] = -self.m
         rhs = np.empty(4)
-        rhs[:3] = (np.cross(r, self.m * self.gvec + F) + tau_twist + tau
-                   - np.cross(w, Ic @ w) - self.m * np.cross(r, a_rest))
+        rhs[:3] = (_cross(r, self.m * self.gvec + F) + tau_twist + tau
+                   - _cross(w, Ic @ w) - self.m * _cross(r, a_rest))
         rhs[3] = (self.m * self.gvec @ n + self.kappa_b * (q[3] + self.s) + F @ n
                   - self.m * a_rest @ n)
         sol = np.linalg.solve(lhs, rhs)

@@ -13,9 +13,12 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm
 
-STEP_DIGITS = 12
-"""Significant digits kept of a step size for the transition-matrix cache: hosts
-pass ``h = t_next - t`` with round-off, which must not trigger a new expm."""
+STEP_DIGITS = 9
+"""Significant digits of a step size that make its cache key. Hosts pass
+``h = t_next - t``, whose round-off grows with t (about 1.5e-9 of a 0.04 s step
+after three days); it must not trigger a new expm on every step. The matrices
+are computed for the first step seen with that key, so the error stays at the
+host's own round-off."""
 
 
 def zoh(A: np.ndarray, B: np.ndarray, h: float):
@@ -46,9 +49,9 @@ def zoh(A: np.ndarray, B: np.ndarray, h: float):
 class Stepper:
     """State of ``x' = A x + B u`` advanced exactly over steps of any size.
 
-    The transition matrices are cached per step size, with the step rounded to
-    :data:`STEP_DIGITS` significant digits (so a host's round-off in h reuses the
-    cache entry and the rounded step is what is integrated).
+    The transition matrices are cached per step size, keyed by the step rounded
+    to :data:`STEP_DIGITS` significant digits (so a host's round-off in h reuses
+    the cache entry).
 
     Parameters
     ----------
@@ -75,7 +78,7 @@ class Stepper:
         if hit is None:
             if len(self._cache) >= self._max:
                 self._cache.pop(next(iter(self._cache)))
-            hit = self._cache[key] = zoh(self.A, self.B, key)
+            hit = self._cache[key] = zoh(self.A, self.B, h)
             self.expm_count += 1
         return hit
 

@@ -10,10 +10,22 @@
  * fmi2ExitInitializationMode and fmi2DoStep, turns a raised flag into fmi2Error.
  * pythonfmu passes the slave's messages to the host only while debug logging is
  * on; the slave logs nothing but rejections, so the shim keeps it on: a host
- * always hears why a call failed. No physics and no state live here.
+ * always hears why a call failed.
+ *
+ * The host's logger is never handed to pythonfmu. pythonfmu 0.7.0 keeps the
+ * pointer to the callbacks struct and can route a later instance's messages
+ * through an earlier instance's callbacks; once the host has released those
+ * (fmpy does when simulate_fmu raises), the next message crashes the process.
+ * pythonfmu only ever sees a callbacks struct of the shim's that is never freed
+ * (one small record per instantiation) and shim_logger, which lives as long as
+ * the process (this library pins itself). shim_logger passes a message on only
+ * to a live instance's logger, formatted and with "%s". No physics and no
+ * model state live here.
  */
 #define _GNU_SOURCE
 #include <dlfcn.h>
+#include <pthread.h>
+#include <stdarg.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -75,16 +87,90 @@ FORWARD(const char *, "default", fmi2GetTypesPlatform, (void), ())
 FORWARD(const char *, "2.0", fmi2GetVersion, (void), ())
 FORWARD(fmi2Status, fmi2Error, fmi2SetDebugLogging,
         (fmi2Component c, fmi2Boolean on, size_t n, const fmi2String cat[]), (c, fmi2True, n, cat))
-FORWARD(fmi2Component, NULL, fmi2Instantiate,
-        (fmi2String name, fmi2Type type, fmi2String guid, fmi2String res,
-         const fmi2CallbackFunctions *cb, fmi2Boolean visible, fmi2Boolean logging),
-        (name, type, guid, res, cb, visible, fmi2True))
+/* live instances: what the host gave us, keyed by the record's address */
+typedef struct Record {
+    struct Record *next;
+    fmi2CallbackFunctions mine; /* what pythonfmu gets: lives as long as the process */
+    int alive;
+    fmi2Component component;
+    fmi2CallbackLogger logger;
+    fmi2ComponentEnvironment environment;
+    char name[256];
+} Record;
+
+static Record *live = NULL;
+static pthread_mutex_t live_lock = PTHREAD_MUTEX_INITIALIZER;
+
+static void shim_logger(fmi2ComponentEnvironment env, fmi2String name, fmi2Status status,
+                        fmi2String category, fmi2String message, ...)
+{
+    char text[4096];
+    va_list args;
+    va_start(args, message);
+    vsnprintf(text, sizeof text, message ? message : "", args);
+    va_end(args);
+    fmi2CallbackLogger logger = NULL;
+    fmi2ComponentEnvironment host_env = NULL;
+    pthread_mutex_lock(&live_lock);
+    Record *hit = NULL;
+    for (Record *r = live; r != NULL; r = r->next)
+        if ((void *)r == env && r->alive) hit = r;
+    for (Record *r = live; hit == NULL && r != NULL; r = r->next)
+        if (r->alive && name != NULL && strncmp(r->name, name, sizeof r->name) == 0) hit = r;
+    if (hit != NULL) {
+        logger = hit->logger;
+        host_env = hit->environment;
+    }
+    pthread_mutex_unlock(&live_lock);
+    if (logger != NULL)
+        logger(host_env, name, status, category ? category : "", "%s", text);
+    else
+        fprintf(stderr, "[%s] %s\n", name ? name : "?", text);
+}
+
+static fmi2CallbackFunctions shim_callbacks = {shim_logger, calloc, free, NULL, NULL};
+
+fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, fmi2String res,
+                              const fmi2CallbackFunctions *cb, fmi2Boolean visible, fmi2Boolean logging)
+{
+    static fmi2InstantiateTYPE *fn = NULL;
+    static int pinned = 0;
+    if (!pinned) { /* keep shim_logger mapped even after the host unloads this library */
+        Dl_info info;
+        if (dladdr((void *)&shim_logger, &info) != 0 && info.dli_fname != NULL)
+            pinned = dlopen(info.dli_fname, RTLD_NOW | RTLD_NOLOAD | RTLD_NODELETE) != NULL;
+    }
+    if (fn == NULL) fn = (fmi2InstantiateTYPE *)inner("fmi2Instantiate");
+    if (fn == NULL) return NULL;
+    Record *r = calloc(1, sizeof *r);
+    if (r == NULL) return NULL;
+    r->logger = cb ? cb->logger : NULL;
+    r->environment = cb ? cb->componentEnvironment : NULL;
+    snprintf(r->name, sizeof r->name, "%s", name ? name : "");
+    r->mine = shim_callbacks;
+    r->mine.componentEnvironment = r;
+    r->alive = 1;
+    pthread_mutex_lock(&live_lock);
+    r->next = live;
+    live = r;
+    pthread_mutex_unlock(&live_lock);
+    fmi2Component c = fn(name, type, guid, res, &r->mine, visible, fmi2True);
+    pthread_mutex_lock(&live_lock);
+    r->component = c;
+    r->alive = c != NULL;
+    pthread_mutex_unlock(&live_lock);
+    return c;
+}
 
 void fmi2FreeInstance(fmi2Component c)
 {
     static fmi2FreeInstanceTYPE *fn = NULL;
     if (fn == NULL) fn = (fmi2FreeInstanceTYPE *)inner("fmi2FreeInstance");
     if (fn != NULL && c != NULL) fn(c);
+    pthread_mutex_lock(&live_lock);
+    for (Record *r = live; r != NULL; r = r->next)
+        if (r->alive && r->component == c) r->alive = 0; /* kept: pythonfmu may still point at it */
+    pthread_mutex_unlock(&live_lock);
 }
 
 FORWARD(fmi2Status, fmi2Error, fmi2SetupExperiment,

@@ -1,0 +1,14 @@
+"""Shared fixtures: the FMUs are built once per test session into a temporary folder."""
+import pytest
+
+from peterfmu.build import build_fmus
+
+PAPER_ANGLES = {"theta0": 0.036, "eta0": -0.0084}
+"""The misalignment the seed paper fits to its 1-DoF data (Sec. 2, after eq. 1) [rad]."""
+
+
+@pytest.fixture(scope="session")
+def fmu_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fmus")
+    build_fmus(out)
+    return out
