@@ -104,6 +104,23 @@ def cmd_build(args) -> int:
     return 0
 
 
+def cmd_fit_crossbar(args) -> int:
+    """Refit the crossbar parameters to the paper's 2-DoF peaks and compare with the table."""
+    from .crossbar_fit import fit_crossbar
+    from .parameters import PARAMETERS
+
+    fit = fit_crossbar()
+    if args.json:
+        print(json.dumps(fit.as_dict(), indent=1))
+        return 0
+    print("crossbar fit to the seed paper's 2-DoF peaks (fixed: a_arm, a_l1, a_kappa_b; I11 = I22 = 0.55 I33)")
+    for line, f in fit.frequencies_hz.items():
+        print(f"  {line:<20} model {f:.6g} Hz  (rel. error {fit.relative_error[line]:+.1e})")
+    for name, value in fit.parameters.items():
+        print(f"  {name:<10} = {value:.6g} {PARAMETERS[name].unit:<8} (table default {PARAMETERS[name].default:g})")
+    return 0
+
+
 def cmd_demo(args) -> int:
     """The main job: build the FMUs, print the eigenfrequency tables, check the FMU against them."""
     from .demo import run_demo
@@ -131,6 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--effect", action="append", help="effect built into the FMUs (repeatable)")
     p.add_argument("--effect-file", action="append", help="a Python file defining an Effect subclass")
     p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("fit-crossbar", help="refit the crossbar parameters to the paper's 2-DoF peaks")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_fit_crossbar)
 
     p = sub.add_parser("demo", help="main job: build, eigenfrequency tables, FMU check")
     p.add_argument("--out", default="build")

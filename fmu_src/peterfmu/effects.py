@@ -73,3 +73,33 @@ def resolve(names, effect_files=(), base: Path | None = None) -> list[Effect]:
             raise ParameterError(f"effect {name!r} is unknown: allowed " + (", ".join(CATALOGUE) or "(none yet)"))
         out.append(CATALOGUE[name]())
     return out
+
+
+def _skew(r):
+    import numpy as np
+    return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+
+
+@register
+class SensorCrosstalk(Effect):
+    """A readout frame rotated by small angles (xtalk_rx, xtalk_ry, xtalk_rz) against the inertial
+    frame (a tilted or rotated sensor housing): measured = (1 - [r]x) true, for the three
+    translations and the three rotations alike.
+
+    Same frequencies, no splitting: it only moves lines into other channels (z sees x by
+    xtalk_ry, y sees x by xtalk_rz, ...). Indistinguishable in one run from a crossbar whose arms
+    are turned by the same angle against the sensor (a_phi0 in the double model).
+    """
+
+    name = "sensor_crosstalk"
+    explanation = ("readout mixing between channels from a tilted or rotated sensor housing: "
+                   "same frequencies, lines appear in new channels, no splitting")
+    params = tuple(Param(f"xtalk_r{a}", 0.0, "rad", -0.2, 0.2, f"rotation of the sensor frame about {a}",
+                         "effect default: off") for a in "xyz")
+
+    def apply(self, lin, values):
+        import numpy as np
+        from .model import with_terms
+        mix = np.eye(3) - _skew([values[p.name] for p in self.params])
+        block = np.kron(np.eye(2), mix)
+        return with_terms(lin, Cq=block @ lin.Cq, Cv=block @ lin.Cv)

@@ -140,42 +140,39 @@ for _c, _u, _b, _what in (("theta", "rad", SMALL_ANGLE, "swing angle about x"),
     _STARTS.append(_start(f"{_c}_start", _u, f"initial TM {_what}, from equilibrium", _b))
     _STARTS.append(_start(f"{_c}_dot_start", f"{_u}/s", f"initial TM {_what} rate", 10 * _b))
 
-_CROSSBAR_SOURCE = "plausible value, see README (crossbar parameters)"
+_FIXED = "plausible value, fixed in the crossbar fit (README: crossbar parameters)"
+_FITTED = "fitted to the paper's 2-DoF peaks: peterfmu fit-crossbar"
+_CROSS = "flat cross: 0.55 a_I33 (fit)"
+_D = ("double",)
 _CROSSBAR = [
-    Param("a_m", 0.5, "kg", 0.0, 100.0, "crossbar + counterweights mass", _CROSSBAR_SOURCE,
-          lower_open=True, models=("double",)),
-    Param("a_I11", 2.0e-3, "kg.m2", 0.0, 10.0, "crossbar principal moment of inertia about u1",
-          _CROSSBAR_SOURCE, lower_open=True, models=("double",)),
-    Param("a_I22", 2.0e-3, "kg.m2", 0.0, 10.0, "crossbar principal moment of inertia about u2",
-          _CROSSBAR_SOURCE, lower_open=True, models=("double",)),
-    Param("a_I33", 3.0e-3, "kg.m2", 0.0, 10.0, "crossbar principal moment of inertia about u3 (vertical)",
-          _CROSSBAR_SOURCE, lower_open=True, models=("double",)),
-    _length("a_l0", 1.0, "upper fibre length at equilibrium", _CROSSBAR_SOURCE, models=("double",)),
-    _length("a_l1", 0.05, "upper fibre's lower clamp Pa down to the crossbar centre of mass",
-            _CROSSBAR_SOURCE, models=("double",)),
-    _length("a_arm", 0.1, "horizontal arm from the upper fibre axis to the TM fibre clamp P1 (along y)",
-            _CROSSBAR_SOURCE, models=("double",)),
-    Param("a_drop", 0.0, "m", -1.0, 1.0, "height of Pa above the TM fibre clamp P1", _CROSSBAR_SOURCE,
-          models=("double",)),
-    Param("a_kappa_t", 1.0e-8, "N.m/rad", 0.0, 1.0, "upper fibre torsion constant", _CROSSBAR_SOURCE,
-          lower_open=True, models=("double",)),
-    Param("a_kappa_b", 1000.0, "N/m", 0.0, 1e7, "upper fibre axial spring constant", _CROSSBAR_SOURCE,
-          lower_open=True, models=("double",)),
-    _angle("a_theta0", "misalignment of the crossbar principal axes from the upper fibre, about x",
-           models=("double",)),
-    _angle("a_eta0", "misalignment of the crossbar principal axes from the upper fibre, about y",
-           models=("double",)),
+    Param("a_m", 3.969, "kg", 0.0, 100.0, "crossbar + counterweights mass", _FITTED, lower_open=True, models=_D),
+    Param("a_I11", 0.05016, "kg.m2", 0.0, 10.0, "crossbar principal moment of inertia about u1 (about its CM)",
+          _CROSS, lower_open=True, models=_D),
+    Param("a_I22", 0.05016, "kg.m2", 0.0, 10.0, "crossbar principal moment of inertia about u2 (about its CM)",
+          _CROSS, lower_open=True, models=_D),
+    Param("a_I33", 0.09119, "kg.m2", 0.0, 10.0, "crossbar principal moment of inertia about u3 (yaw)",
+          _FITTED, lower_open=True, models=_D),
+    _length("a_l0", 1.226, "upper fibre length at equilibrium", _FITTED, models=_D),
+    _length("a_l1", 0.3, "upper fibre's lower clamp Pa down to the crossbar centre of mass", _FIXED, models=_D),
+    _length("a_arm", 0.3, "horizontal arm from the upper fibre axis to the TM fibre clamp P1 (along y)",
+            _FIXED, models=_D),
+    Param("a_drop", 0.0, "m", -1.0, 1.0, "height of Pa above the TM fibre clamp P1", _FIXED, models=_D),
+    Param("a_kappa_t", 7.819e-6, "N.m/rad", 0.0, 1.0, "upper fibre torsion constant", _FITTED,
+          lower_open=True, models=_D),
+    Param("a_kappa_b", 7500.0, "N/m", 0.0, 1e7, "upper fibre axial spring constant EA/l", _FIXED,
+          lower_open=True, models=_D),
+    _angle("a_theta0", "misalignment of the crossbar principal axes from the upper fibre, about x", models=_D),
+    _angle("a_eta0", "misalignment of the crossbar principal axes from the upper fibre, about y", models=_D),
     _angle("a_phi0", "misalignment of the crossbar principal axes about the upper fibre axis",
-           bound=math.pi, models=("double",)),
+           bound=math.pi, models=_D),
 ]
 for _c, _u, _b, _what in (("theta", "rad", SMALL_ANGLE, "swing angle about x"),
                           ("eta", "rad", SMALL_ANGLE, "swing angle about y"),
                           ("phi", "rad", math.pi, "torsion angle"),
                           ("delta", "m", 0.01, "upper fibre elongation")):
-    _CROSSBAR.append(_start(f"a_{_c}_start", _u, f"initial crossbar {_what}, from equilibrium", _b,
-                            models=("double",)))
+    _CROSSBAR.append(_start(f"a_{_c}_start", _u, f"initial crossbar {_what}, from equilibrium", _b, models=_D))
     _CROSSBAR.append(_start(f"a_{_c}_dot_start", f"{_u}/s", f"initial crossbar {_what} rate", 10 * _b,
-                            models=("double",)))
+                            models=_D))
 
 PARAMETERS: dict[str, Param] = {p.name: p for p in _TM + _STARTS + _CROSSBAR}
 """The parameter table, by name."""
