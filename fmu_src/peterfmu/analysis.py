@@ -71,6 +71,8 @@ class SinusoidFit:
         RMS of the residual over all samples and channels.
     signal_rms : float
         RMS of the record (for a relative figure).
+    offset : ndarray, shape (channels,)
+        Constant part of each channel (a static deflection).
     """
 
     frequencies_hz: np.ndarray
@@ -78,6 +80,14 @@ class SinusoidFit:
     phases: np.ndarray
     residual_rms: float
     signal_rms: float
+    offset: np.ndarray
+
+    def tilt_deg(self, k: int, ix: int = 0, iy: int = 1) -> float:
+        """Direction of line ``k``'s motion in the (channel ix, channel iy) plane, degrees from ix
+        towards iy in (-90, 90] (the Lissajous tilt of a linearly polarised line)."""
+        ax, ay = self.amplitudes[k, ix], self.amplitudes[k, iy]
+        same = np.cos(self.phases[k, iy] - self.phases[k, ix]) >= 0
+        return float(np.degrees(np.arctan2(ay if same else -ay, ax)))
 
 
 def _basis(f, t):
@@ -85,7 +95,7 @@ def _basis(f, t):
     return np.hstack([np.cos(arg), np.sin(arg), np.ones((len(t), 1))])
 
 
-def fit_sinusoids(x, fs: float, f_init, xtol: float = 1e-15) -> SinusoidFit:
+def fit_sinusoids(x, fs: float, f_init, xtol: float = 1e-15, refine: bool = True) -> SinusoidFit:
     """Refine line frequencies by variable projection (amplitudes solved linearly).
 
     For noise-free output of an undamped linear model (exact ZOH stepping) the
@@ -99,6 +109,9 @@ def fit_sinusoids(x, fs: float, f_init, xtol: float = 1e-15) -> SinusoidFit:
         Sample rate [Hz].
     f_init : sequence of float
         Initial frequencies [Hz], e.g. from :func:`periodogram_peaks`.
+    refine : bool
+        False keeps the frequencies fixed (only amplitudes, phases and offsets are fitted): how well
+        a given set of lines explains a record.
     """
     x = np.asarray(x, dtype=float)
     x = x[:, None] if x.ndim == 1 else x
@@ -113,9 +126,12 @@ def fit_sinusoids(x, fs: float, f_init, xtol: float = 1e-15) -> SinusoidFit:
         coef, *_ = np.linalg.lstsq(A, xs, rcond=None)
         return (xs - A @ coef).ravel()
 
-    sol = least_squares(residual, np.zeros(len(f0)), method="lm", xtol=xtol, ftol=1e-15, gtol=1e-15,
-                        x_scale=1.0 / (f0 * t[-1] * 2 * np.pi))
-    f = f0 * (1 + sol.x)
+    if refine:
+        sol = least_squares(residual, np.zeros(len(f0)), method="lm", xtol=xtol, ftol=1e-15, gtol=1e-15,
+                            x_scale=1.0 / (f0 * t[-1] * 2 * np.pi))
+        f = f0 * (1 + sol.x)
+    else:
+        f = f0
     A = _basis(f, t)
     coef, *_ = np.linalg.lstsq(A, xs, rcond=None)
     n = len(f)
@@ -123,4 +139,5 @@ def fit_sinusoids(x, fs: float, f_init, xtol: float = 1e-15) -> SinusoidFit:
     res = (xs - A @ coef) * scale
     order = np.argsort(f)
     return SinusoidFit(f[order], np.hypot(c, s)[order], np.arctan2(-s, c)[order],
-                       float(np.sqrt(np.mean(res ** 2))), float(np.sqrt(np.mean(x ** 2))))
+                       float(np.sqrt(np.mean(res ** 2))), float(np.sqrt(np.mean(x ** 2))),
+                       coef[2 * n] * scale)

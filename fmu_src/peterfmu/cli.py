@@ -121,6 +121,19 @@ def cmd_fit_crossbar(args) -> int:
     return 0
 
 
+def cmd_validate(args) -> int:
+    """Run the validation suite on the FMUs; exit 1 if a case fails its tolerance."""
+    from .validate import run_validation
+
+    rep = run_validation(args.fmu_dir, args.report, quick=args.quick, build=not args.no_build)
+    for r in rep.rows:
+        mark = "ok  " if r.passed else "FAIL"
+        print(f"{mark} {r.case}: {r.quantity}: expected {r.expected:.10g}, measured {r.measured:.10g}")
+    print(f"{len(rep.rows) - len(rep.failures)} passed, {len(rep.failures)} failed; report: "
+          f"{args.report}/report.md")
+    return 1 if rep.failures else 0
+
+
 def cmd_demo(args) -> int:
     """The main job: build the FMUs, print the eigenfrequency tables, check the FMU against them."""
     from .demo import run_demo
@@ -148,6 +161,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--effect", action="append", help="effect built into the FMUs (repeatable)")
     p.add_argument("--effect-file", action="append", help="a Python file defining an Effect subclass")
     p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("validate", help="the FMUs run by fmpy against the analytic eigenfrequencies")
+    p.add_argument("--fmu-dir", default="build", help="where the FMUs are (built there first)")
+    p.add_argument("--report", default="validation/report", help="report folder (report.md + PNG)")
+    p.add_argument("--quick", action="store_true", help="shorter records, same cases (CI)")
+    p.add_argument("--no-build", action="store_true", help="take the FMUs in --fmu-dir as they are")
+    p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("fit-crossbar", help="refit the crossbar parameters to the paper's 2-DoF peaks")
     p.add_argument("--json", action="store_true")

@@ -58,4 +58,11 @@ def run_demo(out="build") -> int:
             print(f"  {FMU_NAMES[model]:<15} expected {e:.10g} Hz  measured {m:.10g} Hz  "
                   f"rel. error {r:+.1e}  {'ok' if ok else 'FAIL'} (tolerance 1e-8)")
     print("\nFMU check:", "all lines within 1e-8" if not failures else f"{failures} line(s) off")
-    return 1 if failures else 0
+
+    from .validate import run_validation
+    print("\n== Validation suite (peterfmu validate): the FMUs through fmpy vs the analytic model ==")
+    rep = run_validation(out, "validation/report", quick=False, build=False)
+    for r in rep.failures:
+        print(f"  FAIL {r.case}: {r.quantity}: expected {r.expected:.10g}, measured {r.measured:.10g}")
+    print(f"  {len(rep.rows) - len(rep.failures)} of {len(rep.rows)} rows pass; report: validation/report/report.md")
+    return 1 if failures or rep.failures else 0

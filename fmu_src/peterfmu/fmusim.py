@@ -9,7 +9,7 @@ from .analysis import fit_sinusoids
 from .model import OUTPUTS
 
 
-def run_fmu(path, start_values=None, stop_time=1000.0, step=0.04, input=None):
+def run_fmu(path, start_values=None, stop_time=1000.0, step=0.04, input=None):  # noqa: A002 (fmpy's name)
     """Simulate an FMU with fmpy; returns (t [s], outputs (N, 6) in the order x, y, z, theta, eta, phi)."""
     import fmpy
 
