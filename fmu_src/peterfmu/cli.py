@@ -97,7 +97,12 @@ def cmd_params(args) -> int:
 
 def cmd_build(args) -> int:
     """Build the FMUs into --out."""
+    from pathlib import Path
+
     from .build import build_fmus
+
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise UserError(f"--out {args.out!r} is an existing file: allowed a folder (created if missing)")
 
     for f in build_fmus(args.out, models=args.models, effects=args.effect or (), effect_files=args.effect_file or ()):
         print(f"wrote {f}")
@@ -134,6 +139,46 @@ def cmd_validate(args) -> int:
     return 1 if rep.failures else 0
 
 
+def cmd_cosim(args) -> int:
+    """Run the closed-loop SSP with fmpy and/or libcosim; compare with each other and with theory."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from .cosim import closed_loop_reference, run_fmpy, run_libcosim
+
+    ssp = Path(args.ssp)
+    if not ssp.is_file():
+        raise UserError(f"SSP file {str(ssp)!r} does not exist: run 'peterfmu build' first (it writes "
+                        "build/closed_loop.ssp and build/closed_loop_double.ssp)")
+    if not (args.stop_time > 0 and args.step > 0):
+        raise UserError(f"--stop-time {args.stop_time!r} and --step {args.step!r}: allowed positive numbers")
+    model = "double" if "double" in ssp.stem else "single"
+    runs = {}
+    if args.host in ("fmpy", "both"):
+        runs["fmpy"] = run_fmpy(ssp, args.stop_time, args.step)
+    if args.host in ("libcosim", "both"):
+        try:
+            runs["libcosim"] = run_libcosim(ssp, args.stop_time, args.step)
+        except ImportError:
+            raise UserError("libcosim host: libcosimpy is not installed (pip install 'peterfmu[cosim]')") from None
+    ref = closed_loop_reference(model, stop_time=args.stop_time, step=args.step)
+    for host, (t, rec) in runs.items():
+        worst = max(np.max(np.abs(rec[k] - ref[1][k])) / max(np.max(np.abs(ref[1][k])), 1e-300) for k in rec)
+        print(f"{host:<9} {len(t)} samples, max deviation from the matrix-and-law reference: {worst:.2e}")
+    if len(runs) == 2:
+        (t1, a), (t2, b) = runs.values()
+        worst = max(np.max(np.abs(a[k] - b[k])) / max(np.max(np.abs(a[k])), 1e-300) for k in a)
+        print(f"fmpy vs libcosim: max relative difference {worst:.2e}")
+    if args.out:
+        t, rec = next(iter(runs.values()))
+        names = list(rec)
+        np.savetxt(args.out, np.column_stack([t] + [rec[n] for n in names]), delimiter=",",
+                   header=",".join(["time"] + names), comments="")
+        print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     """The main job: build the FMUs, print the eigenfrequency tables, check the FMU against them."""
     from .demo import run_demo
@@ -168,6 +213,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="shorter records, same cases (CI)")
     p.add_argument("--no-build", action="store_true", help="take the FMUs in --fmu-dir as they are")
     p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("cosim", help="run the closed-loop SSP with fmpy and libcosim")
+    p.add_argument("--ssp", default="build/closed_loop.ssp")
+    p.add_argument("--host", choices=("fmpy", "libcosim", "both"), default="both")
+    p.add_argument("--stop-time", type=float, default=300.0)
+    p.add_argument("--step", type=float, default=0.04)
+    p.add_argument("--out", help="CSV of the first host's signals")
+    p.set_defaults(func=cmd_cosim)
 
     p = sub.add_parser("fit-crossbar", help="refit the crossbar parameters to the paper's 2-DoF peaks")
     p.add_argument("--json", action="store_true")

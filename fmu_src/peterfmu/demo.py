@@ -59,6 +59,10 @@ def run_demo(out="build") -> int:
                   f"rel. error {r:+.1e}  {'ok' if ok else 'FAIL'} (tolerance 1e-8)")
     print("\nFMU check:", "all lines within 1e-8" if not failures else f"{failures} line(s) off")
 
+    print("\n== Closed loop: build/closed_loop.ssp run by fmpy and by libcosim ==")
+    from .cli import main as cli_main
+    cli_main(["cosim", "--ssp", str(out / "closed_loop.ssp"), "--stop-time", "120"])
+
     from .validate import run_validation
     print("\n== Validation suite (peterfmu validate): the FMUs through fmpy vs the analytic model ==")
     rep = run_validation(out, "validation/report", quick=False, build=False)
