@@ -19,9 +19,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
-from pythonfmu.enums import Fmi2Status
+from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Variability, Integer, Real
 
+from .fmu import RejectingSlave
 from .parameters import Param, ParameterError
 
 _C = "controller default"
@@ -69,7 +69,7 @@ def disturbance_value(p: dict, seed: int, t: float) -> tuple[float, float]:
             p["sine_F_x"] * s + p["noise_F_x"] * noise_sample(seed, k, 1))
 
 
-class _Companion(Fmi2Slave):
+class _Companion(RejectingSlave):
     PARAMS: tuple = ()
     author = "peterfmu developers"
     license = "MIT"
@@ -83,17 +83,32 @@ class _Companion(Fmi2Slave):
             setattr(self, p.name, p.default)
             self.register_variable(Real(p.name, causality=Fmi2Causality.parameter,
                                         variability=Fmi2Variability.fixed, description=p.description))
-        self.peterfmu_error = False
-        from pythonfmu import Boolean
-        self.register_variable(Boolean(
-            "peterfmu_error", causality=Fmi2Causality.local, variability=Fmi2Variability.discrete,
-            description="true after a rejected call (bad parameter, input or step size); the log says why"))
+        self.register_error_flag()
         self._ready = False
+        self._p = None
 
-    def _reject(self, message):
-        self.log(f"{self.instance_name}: {message}", Fmi2Status.error)
-        self.peterfmu_error = True
-        return False
+    def exit_initialization_mode(self):
+        self.peterfmu_error = False
+        p = self._params()
+        if p is None:
+            return
+        self._p = p
+        self._start()
+        self._ready = True
+
+    def _start(self):
+        """Set the initial state from the validated parameters ``self._p``."""
+
+    def _get_fmu_state(self):
+        state = super()._get_fmu_state()
+        state.update(_ready=self._ready, _p=self._p)
+        return state
+
+    def _set_fmu_state(self, state):
+        state = dict(state)
+        self._ready = state.pop("_ready")
+        self._p = state.pop("_p")
+        super()._set_fmu_state(state)
 
     def _params(self) -> dict | None:
         values = {}
@@ -147,14 +162,9 @@ class ControllerSlave(_Companion):
         self._prev = None
         self._k = 0
 
-    def exit_initialization_mode(self):
-        self.peterfmu_error = False
-        p = self._params()
-        if p is None:
-            return
-        self._p = p
+    def _start(self):
         self._prev = None  # the first sample has no previous one: its derivative term is 0
-        self._ready = True
+        self._k = 0
 
     def do_step(self, current_time, step_size):
         if not self._check_step(step_size):
@@ -179,9 +189,7 @@ class ControllerSlave(_Companion):
 
     def _get_fmu_state(self):
         state = super()._get_fmu_state()
-        state.update(_prev=None if self._prev is None else list(self._prev), _k=self._k,
-                     _ready=self._ready,
-                     _p=getattr(self, "_p", None))
+        state.update(_prev=None if self._prev is None else list(self._prev), _k=self._k)
         return state
 
     def _set_fmu_state(self, state):
@@ -189,8 +197,6 @@ class ControllerSlave(_Companion):
         prev = state.pop("_prev")
         self._prev = None if prev is None else tuple(prev)
         self._k = state.pop("_k")
-        self._ready = state.pop("_ready")
-        self._p = state.pop("_p")
         super()._set_fmu_state(state)
 
 
@@ -210,28 +216,11 @@ class DisturbanceSlave(_Companion):
             self.register_variable(Real(name, causality=Fmi2Causality.output, variability=Fmi2Variability.continuous,
                                         description=what))
 
-    def exit_initialization_mode(self):
-        self.peterfmu_error = False
-        p = self._params()
-        if p is None:
-            return
-        self._p = p
-        self.tau_z, self.F_x = disturbance_value(p, self.seed, 0.0)
-        self._ready = True
+    def _start(self):
+        self.tau_z, self.F_x = disturbance_value(self._p, self.seed, 0.0)
 
     def do_step(self, current_time, step_size):
         if not self._check_step(step_size):
             return False
         self.tau_z, self.F_x = disturbance_value(self._p, self.seed, current_time + step_size)
         return True
-
-    def _get_fmu_state(self):
-        state = super()._get_fmu_state()
-        state.update(_ready=self._ready, _p=getattr(self, "_p", None))
-        return state
-
-    def _set_fmu_state(self, state):
-        state = dict(state)
-        self._ready = state.pop("_ready")
-        self._p = state.pop("_p")
-        super()._set_fmu_state(state)

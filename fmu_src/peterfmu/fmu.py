@@ -60,7 +60,28 @@ def _start_of(p, values):
     return values[p.name] if p.name in values else p.default
 
 
-class PendulumSlave(Fmi2Slave):
+class RejectingSlave(Fmi2Slave):
+    """A pythonfmu slave that rejects bad calls with fmi2Error instead of raising.
+
+    pythonfmu turns a Python exception into fmi2Fatal; :meth:`_reject` logs the reason at error
+    status and raises the Boolean ``peterfmu_error``, which the binary shim
+    (``shim/fmi2_error_shim.c``) turns into fmi2Error.
+    """
+
+    def register_error_flag(self):
+        self.peterfmu_error = False
+        self.register_variable(Boolean(
+            "peterfmu_error", causality=Fmi2Causality.local, variability=Fmi2Variability.discrete,
+            description="true after a rejected call (bad parameter, input or step size); the log says why"))
+
+    def _reject(self, message):
+        """Log ``message`` at error status and raise the flag (returns False for do_step)."""
+        self.log(f"{self.instance_name}: {message}", Fmi2Status.error)
+        self.peterfmu_error = True
+        return False
+
+
+class PendulumSlave(RejectingSlave):
     """Base of the SinglePendulum and DoublePendulum FMUs (set ``MODEL``)."""
 
     MODEL = "single"
@@ -98,10 +119,7 @@ class PendulumSlave(Fmi2Slave):
             self.register_variable(Real(name, causality=Fmi2Causality.output, variability=Fmi2Variability.continuous,
                                         description=f"{what} along/about {'xyz'[i % 3]}, from equilibrium",
                                         getter=lambda i=i: self._y[i]))
-        self.peterfmu_error = False
-        self.register_variable(Boolean(
-            "peterfmu_error", causality=Fmi2Causality.local, variability=Fmi2Variability.discrete,
-            description="true after a rejected call (bad parameter, input or step size); the log says why"))
+        self.register_error_flag()
         self._stepper = None
         self._C = None
 
@@ -124,13 +142,6 @@ class PendulumSlave(Fmi2Slave):
         return json.loads(path.read_text()) if path.exists() else {}
 
     # --- FMI calls --------------------------------------------------------------------------------
-    def _reject(self, message):
-        """Log ``message`` at error status and raise the flag that the binary shim turns into
-        fmi2Error (pythonfmu would turn a Python exception into fmi2Fatal)."""
-        self.log(f"{self.instance_name}: {message}", Fmi2Status.error)
-        self.peterfmu_error = True
-        return False
-
     def exit_initialization_mode(self):
         self.peterfmu_error = False
         overrides = {p.name: getattr(self, p.name) for p in self._rows
