@@ -1,0 +1,75 @@
+"""Groundwork of the native FMUs (issue #8): the C port of the model assembly and of the exact ZOH
+stepping, compiled with gcc here, against the Python model it ports."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.linalg import eigh, expm
+
+from conftest import PAPER_ANGLES
+from peterfmu import derive
+from peterfmu.effects import resolve
+from peterfmu.model import assemble
+from peterfmu.native import NativeModel, params_header
+from peterfmu.parameters import Values
+from peterfmu.statespace import zoh
+
+CASES = [("single", {}), ("single", PAPER_ANGLES), ("single", dict(PAPER_ANGLES, paper_eq1=True)),
+         ("single", {"theta0": 0.05, "eta0": 0.03, "phi0": 0.4, "I22": 3e-4, "l_c": 0.72}),
+         ("double", {}), ("double", {"theta0": 0.02, "a_eta0": 0.01, "a_phi0": 0.3}),
+         ("double", dict(PAPER_ANGLES, paper_eq1=True))]
+
+
+@pytest.fixture(scope="module")
+def native():
+    return {m: NativeModel(m) for m in ("single", "double")}
+
+
+def test_generated_c_kinematics_are_up_to_date():
+    assert Path(derive.GENERATED_C).read_text() == derive.generate_c(), "run: python -m peterfmu.derive"
+
+
+@pytest.mark.parametrize("model, overrides", CASES)
+def test_c_model_assembles_the_same_state_space_as_python(native, model, overrides):
+    """A, B, C of the C port equal the Python model's to 1e-14 of each matrix's largest entry."""
+    A, B, C, q = native[model].assemble(Values(model, overrides).values)
+    lin = assemble(model, overrides)
+    for mine, ref in zip((A, B, C), lin.state_space()[:3]):
+        assert np.max(np.abs(mine - ref)) <= 1e-14 * np.max(np.abs(ref))
+    np.testing.assert_allclose(q, lin.q_eq, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("h, tol", [(0.04, 1e-13), (1.0, 2e-12), (30.0, 1e-10)])
+def test_c_transition_matrix_accuracy_against_the_exact_modal_one(native, h, tol):
+    """The undamped model's exact transition matrix from its modes (cos, sin of omega h) is the
+    reference. Measured accuracy of the C expm (Pade [13/13], scaling and squaring), relative to the
+    largest entry: 4e-14 at 0.04 s, 9e-13 at 1 s, 3e-11 at 30 s (scipy.linalg.expm: 2e-15, 2e-13,
+    3e-11; it also uses lower Pade degrees for small norms, which the C port does not yet)."""
+    lin = assemble("double", PAPER_ANGLES)
+    A, B, C, _ = lin.state_space()
+    w2, V = eigh(lin.K, lin.M)
+    w, Vi = np.sqrt(w2), np.linalg.inv(V)
+    c, s = np.cos(w * h), np.sin(w * h)
+    exact = np.block([[V @ np.diag(c) @ Vi, V @ np.diag(s / w) @ Vi], [V @ np.diag(-w * s) @ Vi, V @ np.diag(c) @ Vi]])
+    Phi, Gam = native["double"].zoh(A, B, h)
+    assert np.max(np.abs(Phi - exact)) <= tol * np.max(np.abs(exact))
+    Phi_ref, Gam_ref = zoh(A, B, h)
+    assert np.max(np.abs(Gam - Gam_ref)) <= tol * np.max(np.abs(Gam_ref))
+
+
+def test_c_expm_of_a_rotation_is_exact_to_round_off(native):
+    w, h = 53.16, 1.0                       # the bounce over a 1 s step: 53 rad
+    A = np.array([[0.0, 1.0], [-w * w, 0.0]])
+    Phi, _ = native["single"].zoh(np.pad(A, ((0, 6), (0, 6))), np.zeros((8, 6)), h)
+    exact = expm(A * h)
+    ref = np.array([[np.cos(w * h), np.sin(w * h) / w], [-w * np.sin(w * h), np.cos(w * h)]])
+    np.testing.assert_allclose(exact, ref, atol=1e-11 * w)
+    assert np.max(np.abs(Phi[:2, :2] - ref)) <= 1e-11 * w
+
+
+def test_effect_without_a_native_implementation_is_refused():
+    class Fake:
+        name, params = "damping", ()
+    with pytest.raises(ValueError, match=r"effect 'damping' has no native implementation: allowed sensor_crosstalk"):
+        params_header("single", [Fake()])
+    assert "PF_xtalk_rz" in params_header("single", resolve(["sensor_crosstalk"]))
