@@ -39,12 +39,13 @@ def test_c_model_assembles_the_same_state_space_as_python(native, model, overrid
     np.testing.assert_allclose(q, lin.q_eq, rtol=0, atol=1e-15)
 
 
-@pytest.mark.parametrize("h, tol", [(0.04, 1e-13), (1.0, 2e-12), (30.0, 1e-10)])
+@pytest.mark.parametrize("h, tol", [(0.04, 1e-14), (1.0, 1e-13), (30.0, 1e-10)])
 def test_c_transition_matrix_accuracy_against_the_exact_modal_one(native, h, tol):
     """The undamped model's exact transition matrix from its modes (cos, sin of omega h) is the
-    reference. Measured accuracy of the C expm (Pade [13/13], scaling and squaring), relative to the
-    largest entry: 4e-14 at 0.04 s, 9e-13 at 1 s, 3e-11 at 30 s (scipy.linalg.expm: 2e-15, 2e-13,
-    3e-11; it also uses lower Pade degrees for small norms, which the C port does not yet)."""
+    reference. Measured accuracy of the C expm (balancing, Pade degree by norm, scaling and
+    squaring), relative to the largest entry: 1.2e-15 at 0.04 s, 1.4e-14 at 1 s, 3e-11 at 30 s
+    (the Python model, balanced + scipy.linalg.expm: 1.7e-15, 2.2e-13, 3e-11; unbalanced the C
+    port had 4e-14 at 0.04 s)."""
     lin = assemble("double", PAPER_ANGLES)
     A, B, C, _ = lin.state_space()
     w2, V = eigh(lin.K, lin.M)

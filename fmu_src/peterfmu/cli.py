@@ -106,6 +106,15 @@ def cmd_build(args) -> int:
 
     for f in build_fmus(args.out, models=args.models, effects=args.effect or (), effect_files=args.effect_file or ()):
         print(f"wrote {f}")
+    if args.native:
+        from .effects import resolve
+        from .native import build_native
+        try:
+            native = build_native(Path(args.out) / "native", models=args.models, effects=resolve(args.effect or ()))
+        except ValueError as err:
+            raise UserError(str(err)) from None
+        for f in native:
+            print(f"wrote {f}")
     return 0
 
 
@@ -205,6 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", nargs="+", choices=("single", "double"), default=["single", "double"])
     p.add_argument("--effect", action="append", help="effect built into the FMUs (repeatable)")
     p.add_argument("--effect-file", action="append", help="a Python file defining an Effect subclass")
+    p.add_argument("--native", action="store_true",
+                   help="also compile native C FMUs (FMI 2.0 co-simulation) into OUT/native/")
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("validate", help="the FMUs run by fmpy against the analytic eigenfrequencies")

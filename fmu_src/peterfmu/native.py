@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .parameters import Param, table
+from .parameters import Param, Values, table
 
 SOURCES = Path(__file__).resolve().parent / "native"
 MODEL_INDEX = {"single": 0, "double": 1}
@@ -115,3 +115,94 @@ class NativeModel:
                            Gam.ctypes.data_as(dp)) != 0:
             raise RuntimeError("pf_zoh failed")
         return Phi, Gam
+
+
+def _model_description(model: str, effects=()) -> str:
+    """modelDescription.xml of the native FMI 2.0 co-simulation FMU (same names, units, ranges and
+    descriptions as the pythonfmu FMU, generated from the same table)."""
+    import uuid
+    from xml.sax.saxutils import quoteattr
+
+    from . import __version__
+    from .build import FMU_NAMES
+    from .fmu import _UNITS
+    from .model import INPUT_UNITS, INPUTS, OUTPUT_UNITS, OUTPUTS
+
+    rs = rows(model, effects)
+    ident = FMU_NAMES[model]
+    var, units = [], set()
+    for i, p in enumerate(rs):
+        desc = p.description + (f" (follows {p.derived} unless set)" if p.derived else "")
+        if p.kind == "bool":
+            var.append(f'<ScalarVariable name="{p.name}" valueReference="{i}" description={quoteattr(desc)} '
+                       f'causality="parameter" variability="fixed"><Boolean start="{str(bool(p.default)).lower()}"/>'
+                       "</ScalarVariable>")
+            continue
+        start = Values(model, {}).values[p.name] if p.derived else p.default
+        unit = f' unit="{p.unit}"' if p.unit != "1" else ""
+        units.add(p.unit)
+        var.append(f'<ScalarVariable name="{p.name}" valueReference="{i}" description={quoteattr(desc)} '
+                   f'causality="parameter" variability="fixed"><Real start="{float(start)!r}"{unit} '
+                   f'min="{float(p.lower)!r}" max="{float(p.upper)!r}"/></ScalarVariable>')
+    n = len(rs)
+    for k, (name, u) in enumerate(zip(INPUTS, INPUT_UNITS)):
+        units.add(u)
+        what = "force" if name[0] == "F" else "torque"
+        var.append(f'<ScalarVariable name="{name}" valueReference="{n + k}" description="{what} on the TM along '
+                   f'{name[-1]} (inertial frame)" causality="input" variability="continuous">'
+                   f'<Real start="0.0" unit="{u}"/></ScalarVariable>')
+    for k, (name, u) in enumerate(zip(OUTPUTS, OUTPUT_UNITS)):
+        units.add(u)
+        what = "cube centre displacement" if k < 3 else "small rotation of the TM"
+        var.append(f'<ScalarVariable name="{name}" valueReference="{n + 6 + k}" description="{what} along/about '
+                   f'{"xyz"[k % 3]}, from equilibrium" causality="output" variability="continuous" '
+                   f'initial="calculated"><Real unit="{u}"/></ScalarVariable>')
+    first_out = n + 6 + 1  # 1-based index in ModelVariables
+    unknowns = "".join(f'<Unknown index="{first_out + k}"/>' for k in range(6))
+    unit_defs = "".join(f'<Unit name="{u}"><BaseUnit ' + " ".join(f'{b}="{e}"' for b, e in _UNITS[u].items())
+                        + "/></Unit>" for u in sorted(units) if u != "1")
+    return (f'<?xml version="1.0" encoding="UTF-8"?>\n<fmiModelDescription fmiVersion="2.0" modelName="{ident}" '
+            f'guid="{{{uuid.uuid5(uuid.NAMESPACE_URL, "peterfmu/" + ident + "/" + __version__)}}}" '
+            f'description="PETER torsion pendulum, {model} model (peterfmu {__version__}), native C: linearized '
+            f'rigid-body dynamics, exact zero-order-hold stepping" generationTool="peterfmu {__version__}" '
+            'variableNamingConvention="flat" numberOfEventIndicators="0">\n'
+            f'<CoSimulation modelIdentifier="{ident}" canHandleVariableCommunicationStepSize="true" '
+            'canGetAndSetFMUstate="true" canSerializeFMUstate="true" canNotUseMemoryManagementFunctions="true"/>\n'
+            f"<UnitDefinitions>{unit_defs}</UnitDefinitions>\n"
+            '<DefaultExperiment startTime="0.0" stopTime="1000.0" stepSize="0.04"/>\n'
+            "<ModelVariables>\n" + "\n".join(var) + "\n</ModelVariables>\n"
+            f"<ModelStructure><Outputs>{unknowns}</Outputs><InitialUnknowns>{unknowns}</InitialUnknowns>"
+            "</ModelStructure>\n</fmiModelDescription>\n")
+
+
+def build_native(out="build/native", models=("single", "double"), effects=()) -> list[Path]:
+    """Compile the native FMI 2.0 co-simulation FMUs into ``out`` (sources included under sources/)."""
+    import zipfile
+
+    import fmpy
+
+    from .build import FMU_NAMES
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    headers = Path(fmpy.__file__).parent / "c-code"
+    written = []
+    for model in models:
+        ident = FMU_NAMES[model]
+        with tempfile.TemporaryDirectory(prefix="peterfmu_native_") as tmp:
+            d = Path(tmp)
+            srcs = write_sources(d / "sources", model, effects)
+            lib = d / f"{ident}.so"
+            subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", f"-I{headers}", "-o", str(lib),
+                            *[str(f) for f in srcs if f.name in ("fmi2_cs.c", "peterfmu_model.c",
+                                                                   "peterfmu_kinematics.c")], "-lm"],
+                           check=True, capture_output=True, text=True)
+            path = out / f"{ident}.fmu"
+            with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+                z.writestr("modelDescription.xml", _model_description(model, effects))
+                z.write(lib, f"binaries/linux64/{ident}.so")
+                for f in srcs:
+                    if f.name != "fmi3_cs.c":
+                        z.write(f, f"sources/{f.name}")
+        written.append(path)
+    return written
