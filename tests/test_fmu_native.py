@@ -9,7 +9,8 @@ from fmpy.validation import validate_fmu
 
 from conftest import PAPER_ANGLES
 from peterfmu.fmusim import LogCollector, run_fmu, slave
-from peterfmu.native import build_native
+from peterfmu.model import OUTPUTS
+from peterfmu.native import bench_native, build_native, build_native3
 
 START = dict(PAPER_ANGLES, theta_start=1e-5, eta_start=2e-5, phi_start=1e-4, delta_start=1e-7)
 
@@ -18,23 +19,62 @@ START = dict(PAPER_ANGLES, theta_start=1e-5, eta_start=2e-5, phi_start=1e-4, del
 def native_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("native")
     build_native(out)
+    build_native3(out / "fmi3")
     return out
 
 
 @pytest.mark.parametrize("name", ["SinglePendulum", "DoublePendulum"])
-def test_native_fmu_validates_and_carries_its_sources(native_dir, name):
+def test_native_fmus_validate_and_carry_their_sources(native_dir, name):
     import zipfile
-    assert validate_fmu(str(native_dir / f"{name}.fmu")) == []
-    members = zipfile.ZipFile(native_dir / f"{name}.fmu").namelist()
-    for f in ("peterfmu_model.c", "peterfmu_kinematics.c", "fmi2_cs.c", "peterfmu_params.h"):
-        assert f"sources/{f}" in members
+    for path, srcs in ((native_dir / f"{name}.fmu", ("fmi2.c",)),
+                       (native_dir / "fmi3" / f"{name}.fmu", ("fmi3.c", "fmi2.c", "buildDescription.xml",
+                                                             "fmi3Functions.h"))):
+        assert validate_fmu(str(path)) == [], path
+        members = zipfile.ZipFile(path).namelist()
+        for f in ("peterfmu_model.c", "peterfmu_kinematics.c", "peterfmu_params.h", *srcs):
+            assert f"sources/{f}" in members, (path, f)
+
+
+@pytest.mark.parametrize("name", ["SinglePendulum", "DoublePendulum"])
+def test_fmi3_fmu_steps_exactly_like_the_fmi2_one(native_dir, name):
+    sv = dict(START, paper_eq1=True)
+    t2, y2 = run_fmu(native_dir / f"{name}.fmu", sv, 200.0, 0.04)
+    t3, y3 = run_fmu(native_dir / "fmi3" / f"{name}.fmu", sv, 200.0, 0.04)
+    assert np.array_equal(y2, y3)
+
+
+@pytest.mark.parametrize("name", ["SinglePendulum", "DoublePendulum"])
+def test_model_exchange_under_cvode_converges_to_the_exact_stepping(native_dir, name):
+    """fmpy's CVode on the ME interface vs exact ZOH stepping of the CS interface, 20 s: the
+    difference is CVode's (BDF) global error, so it must shrink with the tolerance: at rtol 1e-10
+    below 1e-3 of each channel's amplitude (the 8.5 Hz bounce in z is hardest, 2e-4 measured) and
+    at least 20 times below what rtol 1e-8 gives."""
+    import fmpy
+    sv = dict(PAPER_ANGLES, theta_start=1e-2, eta_start=2e-2, phi_start=1e-1, delta_start=1e-3)
+    path = str(native_dir / f"{name}.fmu")
+    cs = fmpy.simulate_fmu(path, fmi_type="CoSimulation", stop_time=20.0, output_interval=0.04, step_size=0.04,
+                           start_values=sv, output=list(OUTPUTS))
+    err = {}
+    for rtol in (1e-8, 1e-10):
+        me = fmpy.simulate_fmu(path, fmi_type="ModelExchange", solver="CVode", relative_tolerance=rtol,
+                               stop_time=20.0, output_interval=0.04, start_values=sv, output=list(OUTPUTS))
+        err[rtol] = np.array([np.max(np.abs(me[o] - cs[o])) / np.max(np.abs(cs[o])) for o in OUTPUTS])
+    assert np.all(err[1e-10] < 1e-3)
+    assert np.all(err[1e-10] < err[1e-8] / 20)
+
+
+def test_native_single_pendulum_steps_over_a_million_times_a_second_from_c():
+    """Issue #8 goal: >= 1 M steps/s from a C host (fmi2DoStep + fmi2GetReal of six outputs);
+    measured here ~9 M/s (single) and ~3 M/s (double). A loose floor, not a timing test."""
+    assert bench_native("single", steps=2_000_000)["steps_per_second"] > 1e6
 
 
 @pytest.mark.parametrize("name", ["SinglePendulum", "DoublePendulum"])
 def test_native_and_pythonfmu_fmus_agree(fmu_dir, native_dir, name):
     """1000 s at 0.04 s steps, misaligned, all coordinates displaced: 1e-10 of each channel's
     amplitude (measured 2e-11 to 4e-11: both step exactly, their transition matrices differ by
-    ~1e-15 of rounding, which accumulates over 25000 steps)."""
+    ~1e-15 of rounding, which accumulates over 25000 steps; over a day at 1 s steps it reaches
+    4e-9, see the README)."""
     t1, y1 = run_fmu(native_dir / f"{name}.fmu", START, 1000.0, 0.04)
     t2, y2 = run_fmu(fmu_dir / f"{name}.fmu", START, 1000.0, 0.04)
     assert np.max(np.abs(y1 - y2) / np.max(np.abs(y2), axis=0)) < 1e-10

@@ -108,9 +108,11 @@ def cmd_build(args) -> int:
         print(f"wrote {f}")
     if args.native:
         from .effects import resolve
-        from .native import build_native
+        from .native import build_native, build_native3
         try:
-            native = build_native(Path(args.out) / "native", models=args.models, effects=resolve(args.effect or ()))
+            effects = resolve(args.effect or ())
+            native = build_native(Path(args.out) / "native", models=args.models, effects=effects)
+            native += build_native3(Path(args.out) / "native" / "fmi3", models=args.models, effects=effects)
         except ValueError as err:
             raise UserError(str(err)) from None
         for f in native:
@@ -215,7 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--effect", action="append", help="effect built into the FMUs (repeatable)")
     p.add_argument("--effect-file", action="append", help="a Python file defining an Effect subclass")
     p.add_argument("--native", action="store_true",
-                   help="also compile native C FMUs (FMI 2.0 co-simulation) into OUT/native/")
+                   help="also compile native C FMUs into OUT/native/ (FMI 2.0 ME+CS) and OUT/native/fmi3/ (FMI 3.0 CS)")
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("validate", help="the FMUs run by fmpy against the analytic eigenfrequencies")

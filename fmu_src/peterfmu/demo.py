@@ -20,6 +20,9 @@ def run_demo(out="build") -> int:
     out = Path(out)
     for f in build_fmus(out):
         print(f"wrote {f}")
+    from .native import bench_native, build_native, build_native3
+    for f in build_native(out / "native") + build_native3(out / "native" / "fmi3"):
+        print(f"wrote {f}")
     print("\n== SinglePendulum, ideal (no misalignment) ==")
     print(_fmt_modes(normal_modes(assemble("single"))))
     cf = closed_forms(Values("single").values)
@@ -58,6 +61,10 @@ def run_demo(out="build") -> int:
             print(f"  {FMU_NAMES[model]:<15} expected {e:.10g} Hz  measured {m:.10g} Hz  "
                   f"rel. error {r:+.1e}  {'ok' if ok else 'FAIL'} (tolerance 1e-8)")
     print("\nFMU check:", "all lines within 1e-8" if not failures else f"{failures} line(s) off")
+
+    for model in ("single", "double"):
+        b = bench_native(model, steps=1_000_000)
+        print(f"native {FMU_NAMES[model]} from a C host: {b['steps_per_second'] / 1e6:.1f} M steps/s")
 
     print("\n== Closed loop: build/closed_loop.ssp run by fmpy and by libcosim ==")
     from .cli import main as cli_main

@@ -1,7 +1,8 @@
-/* peterfmu native FMU, FMI 2.0 co-simulation: a thin shell over peterfmu_model.c.
+/* peterfmu native FMU, FMI 2.0 co-simulation and model exchange: a thin shell over peterfmu_model.c.
  *
  * Value references: parameters 0 .. PF_NPARAMS-1 (table order; paper_eq1 is the one Boolean),
- * inputs F_x .. tau_z at VR_IN .. VR_IN+5, outputs x .. phi at VR_OUT .. VR_OUT+5.
+ * inputs F_x .. tau_z at VR_IN .. VR_IN+5, outputs x .. phi at VR_OUT .. VR_OUT+5, and for model
+ * exchange the continuous states [q, q'] at VR_STATE .. and their derivatives at VR_DER ...
  * Stepping is exact for inputs held over a step: x <- Phi(h) x + Gam(h) u, with (Phi, Gam)
  * cached by h rounded to 9 significant digits (as peterfmu.statespace does).
  * Bad parameters, non-finite inputs, negative steps and calls out of order return fmi2Error with a
@@ -18,6 +19,8 @@
 
 #define VR_IN PF_NPARAMS
 #define VR_OUT (PF_NPARAMS + PF_INPUTS)
+#define VR_STATE (VR_OUT + PF_OUTPUTS)
+#define VR_DER (VR_STATE + PF_NSTATES)
 #define NS (2 * PF_MAX_COORDS)
 
 typedef struct {
@@ -27,9 +30,21 @@ typedef struct {
     int set[PF_NPARAMS];
     double u[PF_INPUTS], y[PF_OUTPUTS], x[NS];
     double A[NS * NS], B[NS * PF_INPUTS], C[PF_OUTPUTS * NS];
-    double Phi[NS * NS], Gam[NS * PF_INPUTS], h_key;
-    int ns, have_h, initialized;
+    double Phi[NS * NS], Gam[NS * PF_INPUTS], h_key, h_last, time;
+    int ns, have_h, initialized, me, dirty;
+    void (*log3)(void *env, int status, const char *category, const char *message); /* FMI 3.0 host */
+    void *env3;
 } Inst;
+
+static void derivatives(const Inst *c, double *dx)
+{ /* x' = A x + B u */
+    for (int i = 0; i < c->ns; i++) {
+        double s = 0.0;
+        for (int j = 0; j < c->ns; j++) s += c->A[i * c->ns + j] * c->x[j];
+        for (int j = 0; j < PF_INPUTS; j++) s += c->B[i * PF_INPUTS + j] * c->u[j];
+        dx[i] = s;
+    }
+}
 
 static void logf_(Inst *c, fmi2Status st, const char *fmt, ...)
 {
@@ -38,8 +53,9 @@ static void logf_(Inst *c, fmi2Status st, const char *fmt, ...)
     va_start(a, fmt);
     vsnprintf(msg, sizeof msg, fmt, a);
     va_end(a);
-    if (c->cb.logger) c->cb.logger(c->cb.componentEnvironment, c->name, st, st == fmi2OK ? "logAll" : "logStatusError",
-                                   "%s", msg);
+    if (c->log3) c->log3(c->env3, (int)st, st == fmi2OK ? "logAll" : "logStatusError", msg);
+    else if (c->cb.logger) c->cb.logger(c->cb.componentEnvironment, c->name, st,
+                                        st == fmi2OK ? "logAll" : "logStatusError", "%s", msg);
 }
 
 static void outputs(Inst *c)
@@ -111,17 +127,13 @@ fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, f
                               const fmi2CallbackFunctions *cb, fmi2Boolean visible, fmi2Boolean logging)
 {
     (void)guid; (void)res; (void)visible; (void)logging;
-    if (type != fmi2CoSimulation) {
-        if (cb && cb->logger) cb->logger(cb->componentEnvironment, name, fmi2Error, "logStatusError",
-                                         "%s", "this FMU implements co-simulation only");
-        return NULL;
-    }
     Inst *c = calloc(1, sizeof *c);
     if (!c) return NULL;
     if (cb) c->cb = *cb;
     snprintf(c->name, sizeof c->name, "%s", name ? name : "instance");
     for (int i = 0; i < PF_NPARAMS; i++) c->v[i] = PF_TABLE[i].start;
     c->ns = 2 * pf_coordinates(PF_MODEL);
+    c->me = type == fmi2ModelExchange;
     return c;
 }
 
@@ -191,9 +203,14 @@ fmi2Status fmi2GetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t
         if (r < PF_NPARAMS) value[i] = (r == PF_l_c && !c->set[r] && !c->initialized) ? c->v[PF_l0] + c->v[PF_l1]
                                                                                       : c->v[r];
         else if (r < VR_OUT) value[i] = c->u[r - VR_IN];
-        else if (r < VR_OUT + PF_OUTPUTS) value[i] = c->y[r - VR_OUT];
+        else if (r < VR_OUT + PF_OUTPUTS) {
+            if (c->dirty) { outputs(c); c->dirty = 0; } /* model exchange: states set since */
+            value[i] = c->y[r - VR_OUT];
+        }
+        else if (r < VR_DER) value[i] = c->x[r - VR_STATE];
+        else if (r < VR_DER + PF_NSTATES) { double dx[NS]; derivatives(c, dx); value[i] = dx[r - VR_DER]; }
         else {
-            logf_(c, fmi2Error, "%s: value reference %u is unknown: allowed 0 .. %d", c->name, r, VR_OUT + PF_OUTPUTS - 1);
+            logf_(c, fmi2Error, "%s: value reference %u is unknown: allowed 0 .. %d", c->name, r, VR_DER + PF_NSTATES - 1);
             return fmi2Error;
         }
     }
@@ -271,10 +288,12 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real t, fmi2Real h, fmi2Boolean no
             logf_(c, fmi2Error, "%s: input %d = %g at t = %g s: allowed finite values", c->name, i, c->u[i], t);
             return fmi2Error;
         }
-    char key[32];
-    snprintf(key, sizeof key, "%.8e", h); /* 9 significant digits, as peterfmu.statespace */
-    double hk = atof(key);
-    if (!c->have_h || hk != c->h_key) {
+    if (!c->have_h || h != c->h_last) { /* a new step size, or the host's round-off of the old one */
+        char key[32];
+        snprintf(key, sizeof key, "%.8e", h); /* 9 significant digits, as peterfmu.statespace */
+        double hk = atof(key);
+        c->h_last = h;
+        if (c->have_h && hk == c->h_key) goto step;
         if (pf_zoh(c->ns, c->A, c->B, h, c->Phi, c->Gam) != 0) {
             logf_(c, fmi2Error, "%s: transition matrix of step %g s failed", c->name, h);
             return fmi2Error;
@@ -282,6 +301,7 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real t, fmi2Real h, fmi2Boolean no
         c->h_key = hk;
         c->have_h = 1;
     }
+step:;
     double xn[NS];
     for (int i = 0; i < c->ns; i++) {
         double s = 0.0;
@@ -290,6 +310,7 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real t, fmi2Real h, fmi2Boolean no
         xn[i] = s;
     }
     memcpy(c->x, xn, sizeof(double) * c->ns);
+    c->time = t + h;
     outputs(c);
     return fmi2OK;
 }
@@ -358,3 +379,85 @@ fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference
 { (void)vr; (void)n; (void)o; (void)v; logf_(c, fmi2Error, "%s: input derivatives are not supported", ((Inst *)c)->name); return fmi2Error; }
 fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Integer o[], fmi2Real v[])
 { (void)vr; (void)n; (void)o; (void)v; logf_(c, fmi2Error, "%s: output derivatives are not supported", ((Inst *)c)->name); return fmi2Error; }
+
+/* ---------------------------------------------------------------- model exchange */
+
+fmi2Status fmi2EnterEventMode(fmi2Component c) { (void)c; return fmi2OK; }
+
+fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *info)
+{
+    (void)c;
+    info->newDiscreteStatesNeeded = fmi2False;
+    info->terminateSimulation = fmi2False;
+    info->nominalsOfContinuousStatesChanged = fmi2False;
+    info->valuesOfContinuousStatesChanged = fmi2False;
+    info->nextEventTimeDefined = fmi2False;
+    info->nextEventTime = 0.0;
+    return fmi2OK;
+}
+
+fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) { (void)c; return fmi2OK; }
+
+fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean no_prior, fmi2Boolean *enter_event,
+                                       fmi2Boolean *terminate)
+{
+    (void)c; (void)no_prior;
+    *enter_event = fmi2False;
+    *terminate = fmi2False;
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetTime(fmi2Component comp, fmi2Real t) { ((Inst *)comp)->time = t; return fmi2OK; }
+
+fmi2Status fmi2SetContinuousStates(fmi2Component comp, const fmi2Real x[], size_t n)
+{
+    Inst *c = comp;
+    if ((int)n != c->ns) {
+        logf_(c, fmi2Error, "%s: %zu continuous states set: allowed %d", c->name, n, c->ns);
+        return fmi2Error;
+    }
+    for (size_t i = 0; i < n; i++)
+        if (!isfinite(x[i])) {
+            logf_(c, fmi2Error, "%s: continuous state %zu = %g: allowed finite values", c->name, i, x[i]);
+            return fmi2Error;
+        }
+    memcpy(c->x, x, sizeof(double) * n);
+    c->dirty = 1;
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetDerivatives(fmi2Component comp, fmi2Real dx[], size_t n)
+{
+    Inst *c = comp;
+    if ((int)n != c->ns) {
+        logf_(c, fmi2Error, "%s: %zu derivatives asked: allowed %d", c->name, n, c->ns);
+        return fmi2Error;
+    }
+    for (int i = 0; i < PF_INPUTS; i++)
+        if (!isfinite(c->u[i])) {
+            logf_(c, fmi2Error, "%s: input %d = %g: allowed finite values", c->name, i, c->u[i]);
+            return fmi2Error;
+        }
+    derivatives(c, dx);
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real z[], size_t n) { (void)c; (void)z; return n ? fmi2Error : fmi2OK; }
+
+fmi2Status fmi2GetContinuousStates(fmi2Component comp, fmi2Real x[], size_t n)
+{
+    Inst *c = comp;
+    if ((int)n != c->ns) {
+        logf_(c, fmi2Error, "%s: %zu continuous states asked: allowed %d", c->name, n, c->ns);
+        return fmi2Error;
+    }
+    memcpy(x, c->x, sizeof(double) * n);
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component comp, fmi2Real x[], size_t n)
+{
+    Inst *c = comp;
+    for (size_t i = 0; i < n; i++) x[i] = 1.0;
+    return (int)n == c->ns ? fmi2OK : fmi2Error;
+}
