@@ -109,14 +109,19 @@ def double_model():
     return q, geometry, bodies, cube
 
 
-def _function(name, args_q, args_p, expr, doc):
-    """numpy source of one function returning ``expr`` (a sympy Matrix)."""
+def _cse(args_q, args_p, expr):
+    """``expr`` in the array arguments q[i], p[i], as common subexpressions and the reduced matrix."""
     qs = sp.MatrixSymbol("q", len(args_q), 1)
     ps = sp.MatrixSymbol("p", len(args_p), 1)
     sub = {s: qs[i, 0] for i, s in enumerate(args_q)}
     sub.update({s: ps[i, 0] for i, s in enumerate(args_p)})
-    expr = sp.Matrix(expr).xreplace(sub)
-    reps, (reduced,) = sp.cse(expr, symbols=sp.numbered_symbols("t"))
+    reps, (reduced,) = sp.cse(sp.Matrix(expr).xreplace(sub), symbols=sp.numbered_symbols("t"))
+    return reps, reduced
+
+
+def _function(name, args_q, args_p, expr, doc):
+    """numpy source of one function returning ``expr`` (a sympy Matrix)."""
+    reps, reduced = _cse(args_q, args_p, expr)
     printer = sp.printing.numpy.NumPyPrinter({"fully_qualified_modules": False})
     body = [f"def {name}(q, p):", f'    """{doc}"""']
     for sym, val in reps:
@@ -130,12 +135,7 @@ def _function(name, args_q, args_p, expr, doc):
 
 def _c_function(name, args_q, args_p, expr, doc):
     """C source of ``void name(const double *q, const double *p, double *out)``, out row-major."""
-    qs = sp.MatrixSymbol("q", len(args_q), 1)
-    ps = sp.MatrixSymbol("p", len(args_p), 1)
-    sub = {s: qs[i, 0] for i, s in enumerate(args_q)}
-    sub.update({s: ps[i, 0] for i, s in enumerate(args_p)})
-    expr = sp.Matrix(expr).xreplace(sub)
-    reps, (reduced,) = sp.cse(expr, symbols=sp.numbered_symbols("t"))
+    reps, reduced = _cse(args_q, args_p, expr)
     lines = [f"/* {doc} */", f"void {name}(const double *q, const double *p, double *out)", "{"]
     for sym, val in reps:
         lines.append(f"    const double {sym} = {sp.ccode(val)};")

@@ -118,6 +118,13 @@ class NativeModel:
         return Phi, Gam
 
 
+def _unit_definitions(units) -> str:
+    """UnitDefinitions content (FMI 2.0 and 3.0 alike) for the unit names used."""
+    from .fmu import _UNITS
+    return "".join(f'<Unit name="{u}"><BaseUnit ' + " ".join(f'{b}="{e}"' for b, e in _UNITS[u].items())
+                   + "/></Unit>" for u in sorted(units) if u != "1")
+
+
 def _model_description(model: str, effects=()) -> str:
     """modelDescription.xml of the native FMI 2.0 FMU, model exchange and co-simulation (same names,
     units, ranges and descriptions as the pythonfmu FMU, generated from the same table; model
@@ -127,7 +134,6 @@ def _model_description(model: str, effects=()) -> str:
 
     from . import __version__
     from .build import FMU_NAMES
-    from .fmu import _UNITS
     from .model import INPUT_UNITS, INPUTS, OUTPUT_UNITS, OUTPUTS
 
     rs = rows(model, effects)
@@ -176,8 +182,7 @@ def _model_description(model: str, effects=()) -> str:
     first_state = n + 12 + 1
     derivs = "".join(f'<Unknown index="{first_state + ns + k}"/>' for k in range(ns))
     initial = unknowns + "".join(f'<Unknown index="{first_state + k}"/>' for k in range(2 * ns))
-    unit_defs = "".join(f'<Unit name="{u}"><BaseUnit ' + " ".join(f'{b}="{e}"' for b, e in _UNITS[u].items())
-                        + "/></Unit>" for u in sorted(units) if u != "1")
+    unit_defs = _unit_definitions(units)
     return (f'<?xml version="1.0" encoding="UTF-8"?>\n<fmiModelDescription fmiVersion="2.0" modelName="{ident}" '
             f'guid="{{{uuid.uuid5(uuid.NAMESPACE_URL, "peterfmu/" + ident + "/" + __version__)}}}" '
             f'description="PETER torsion pendulum, {model} model (peterfmu {__version__}), native C: linearized '
@@ -194,15 +199,20 @@ def _model_description(model: str, effects=()) -> str:
             f"<InitialUnknowns>{initial}</InitialUnknowns></ModelStructure>\n</fmiModelDescription>\n")
 
 
-def build_native(out="build/native", models=("single", "double"), effects=()) -> list[Path]:
-    """Compile the native FMI 2.0 (model exchange + co-simulation) FMUs into ``out``, with their
-    sources under sources/."""
+_FMI = {  # per FMI version: wrapper source, modelDescription, binary folder, headers shipped
+    2: ("fmi2.c", lambda m, e: _model_description(m, e), "linux64", "fmi2*.h"),
+    3: ("fmi3.c", lambda m, e: _model_description3(m, e), "x86_64-linux", "fmi[23]*.h"),
+}
+
+
+def _build(out, models, effects, fmi: int) -> list[Path]:
     import zipfile
 
     import fmpy
 
     from .build import FMU_NAMES
 
+    wrapper, describe, platform, header_glob = _FMI[fmi]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     headers = Path(fmpy.__file__).parent / "c-code"
@@ -210,25 +220,38 @@ def build_native(out="build/native", models=("single", "double"), effects=()) ->
     for model in models:
         ident = FMU_NAMES[model]
         with tempfile.TemporaryDirectory(prefix="peterfmu_native_") as tmp:
-            d = Path(tmp)
-            srcs = write_sources(d / "sources", model, effects)
-            lib = d / f"{ident}.so"
-            subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", f"-I{headers}", "-o", str(lib),
-                            *[str(f) for f in srcs if f.name in ("fmi2.c", "peterfmu_model.c",
-                                                                   "peterfmu_kinematics.c")], "-lm"],
+            d = Path(tmp) / "sources"
+            write_sources(d, model, effects)
+            (d / "bench_driver.c").unlink()
+            if fmi == 2:
+                (d / "fmi3.c").unlink()
+            for h in headers.glob(header_glob):
+                (d / h.name).write_bytes(h.read_bytes())
+            lib = Path(tmp) / f"{ident}.so"
+            subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", f"-I{d}", "-o", str(lib),
+                            str(d / wrapper), str(d / "peterfmu_model.c"), str(d / "peterfmu_kinematics.c"), "-lm"],
                            check=True, capture_output=True, text=True)
             path = out / f"{ident}.fmu"
             with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
-                z.writestr("modelDescription.xml", _model_description(model, effects))
-                z.write(lib, f"binaries/linux64/{ident}.so")
-                for f in srcs:
-                    if f.name not in ("fmi3.c", "bench_driver.c"):
-                        z.write(f, f"sources/{f.name}")
-                for h in headers.glob("fmi2*.h"):
-                    z.write(h, f"sources/{h.name}")
+                z.writestr("modelDescription.xml", describe(model, effects))
+                z.write(lib, f"binaries/{platform}/{ident}.so")
+                for f in sorted(d.iterdir()):
+                    z.write(f, f"sources/{f.name}")
+                if fmi == 3:
+                    z.writestr("sources/buildDescription.xml", BUILD_DESCRIPTION.format(ident=ident))
         written.append(path)
     return written
 
+
+def build_native(out="build/native", models=("single", "double"), effects=()) -> list[Path]:
+    """Compile the native FMI 2.0 (model exchange + co-simulation) FMUs into ``out``, with their
+    sources under sources/."""
+    return _build(out, models, effects, 2)
+
+
+def build_native3(out="build/native/fmi3", models=("single", "double"), effects=()) -> list[Path]:
+    """Compile the native FMI 3.0 co-simulation FMUs into ``out`` (sources and buildDescription included)."""
+    return _build(out, models, effects, 3)
 
 def bench_native(model: str = "single", steps: int = 2_000_000, step: float = 0.04) -> dict:
     """Steps per second of the native co-simulation binary under a small C host (bench_driver.c):
@@ -259,7 +282,6 @@ def _model_description3(model: str, effects=()) -> str:
 
     from . import __version__
     from .build import FMU_NAMES
-    from .fmu import _UNITS
     from .model import INPUT_UNITS, INPUTS, OUTPUT_UNITS, OUTPUTS
 
     rs = rows(model, effects)
@@ -290,8 +312,7 @@ def _model_description3(model: str, effects=()) -> str:
                    f'initial="calculated" unit="{u}" description="TM observable {name}, from equilibrium"/>')
     outs = "".join(f'<Output valueReference="{n + 6 + k}"/>' for k in range(6))
     init = "".join(f'<InitialUnknown valueReference="{n + 6 + k}"/>' for k in range(6))
-    unit_defs = "".join(f'<Unit name="{u}"><BaseUnit ' + " ".join(f'{b}="{e}"' for b, e in _UNITS[u].items())
-                        + "/></Unit>" for u in sorted(units) if u != "1")
+    unit_defs = _unit_definitions(units)
     token = uuid.uuid5(uuid.NAMESPACE_URL, "peterfmu/fmi3/" + ident + "/" + __version__)
     return (f'<?xml version="1.0" encoding="UTF-8"?>\n<fmiModelDescription fmiVersion="3.0" modelName="{ident}" '
             f'instantiationToken="{{{token}}}" description="PETER torsion pendulum, {model} model (peterfmu '
@@ -320,37 +341,3 @@ BUILD_DESCRIPTION = """<?xml version="1.0" encoding="UTF-8"?>
 """
 
 
-def build_native3(out="build/native/fmi3", models=("single", "double"), effects=()) -> list[Path]:
-    """Compile the native FMI 3.0 co-simulation FMUs into ``out`` (sources and buildDescription included)."""
-    import zipfile
-
-    import fmpy
-
-    from .build import FMU_NAMES
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    headers = Path(fmpy.__file__).parent / "c-code"
-    written = []
-    for model in models:
-        ident = FMU_NAMES[model]
-        with tempfile.TemporaryDirectory(prefix="peterfmu_native3_") as tmp:
-            d = Path(tmp) / "sources"
-            srcs = write_sources(d, model, effects)
-            for h in headers.glob("fmi[23]*.h"):
-                (d / h.name).write_bytes(h.read_bytes())
-            lib = Path(tmp) / f"{ident}.so"
-            subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", f"-I{d}", "-o", str(lib),
-                            str(d / "fmi3.c"), str(d / "peterfmu_model.c"), str(d / "peterfmu_kinematics.c"), "-lm"],
-                           check=True, capture_output=True, text=True)
-            path = out / f"{ident}.fmu"
-            with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
-                z.writestr("modelDescription.xml", _model_description3(model, effects))
-                z.write(lib, f"binaries/x86_64-linux/{ident}.so")
-                for f in sorted(d.iterdir()):
-                    if f.name != "bench_driver.c":
-                        z.write(f, f"sources/{f.name}")
-                z.writestr("sources/buildDescription.xml", BUILD_DESCRIPTION.format(ident=ident))
-            assert srcs
-        written.append(path)
-    return written

@@ -298,6 +298,21 @@ static void gravity(int model, const double *q, const double *p, const double *v
     }
 }
 
+/* Newton system on the free coordinates fr: the potential's gradient r and Hessian a at q */
+static void newton_system(int model, const double *q, const double *p, const double *v, const double *Ks,
+                          const int *fr, int nf, double *a, double *r)
+{
+    int n = pf_coordinates(model);
+    double g[PF_MAX_COORDS], H[PF_MAX_COORDS * PF_MAX_COORDS];
+    gravity(model, q, p, v, g, H);
+    for (int i = 0; i < nf; i++) {
+        double s = g[fr[i]];
+        for (int j = 0; j < n; j++) s += Ks[fr[i] * n + j] * q[j];
+        r[i] = s;
+        for (int j = 0; j < nf; j++) a[i * nf + j] = H[fr[i] * n + fr[j]] + Ks[fr[i] * n + fr[j]];
+    }
+}
+
 static int equilibrium(int model, const double *v, double *q)
 { /* Newton on the potential's gradient over the non-elongation coordinates (model.equilibrium) */
     int n = pf_coordinates(model), fr[PF_MAX_COORDS], nf = 0;
@@ -309,29 +324,16 @@ static int equilibrium(int model, const double *v, double *q)
         if (i % 4 != 3) fr[nf++] = i; /* every body's 4th coordinate is its elongation */
     }
     for (int it = 0; it < 50; it++) {
-        double g[PF_MAX_COORDS], H[PF_MAX_COORDS * PF_MAX_COORDS], a[PF_MAX_COORDS * PF_MAX_COORDS], r[PF_MAX_COORDS];
-        gravity(model, q, p, v, g, H);
-        for (int i = 0; i < nf; i++) {
-            double s = g[fr[i]];
-            for (int j = 0; j < n; j++) s += Ks[fr[i] * n + j] * q[j];
-            r[i] = s;
-            for (int j = 0; j < nf; j++) a[i * nf + j] = H[fr[i] * n + fr[j]] + Ks[fr[i] * n + fr[j]];
-        }
+        double a[PF_MAX_COORDS * PF_MAX_COORDS], r[PF_MAX_COORDS];
+        newton_system(model, q, p, v, Ks, fr, nf, a, r);
         if (solve(nf, 1, a, r) != 0) return -1;
         double big = 0.0;
         for (int i = 0; i < nf; i++) {
             q[fr[i]] -= r[i];
             if (fabs(r[i]) > big) big = fabs(r[i]);
         }
-        if (big < 1e-12) {
-            /* quadratic convergence: one more step lands at round-off, as in model.py */
-            gravity(model, q, p, v, g, H);
-            for (int i = 0; i < nf; i++) {
-                double s = g[fr[i]];
-                for (int j = 0; j < n; j++) s += Ks[fr[i] * n + j] * q[j];
-                r[i] = s;
-                for (int j = 0; j < nf; j++) a[i * nf + j] = H[fr[i] * n + fr[j]] + Ks[fr[i] * n + fr[j]];
-            }
+        if (big < 1e-12) { /* quadratic convergence: one more step lands at round-off, as in model.py */
+            newton_system(model, q, p, v, Ks, fr, nf, a, r);
             if (solve(nf, 1, a, r) != 0) return -1;
             for (int i = 0; i < nf; i++) q[fr[i]] -= r[i];
             return 0;
