@@ -71,12 +71,17 @@ def test_native_single_pendulum_steps_over_a_million_times_a_second_from_c():
 
 @pytest.mark.parametrize("name", ["SinglePendulum", "DoublePendulum"])
 def test_native_and_pythonfmu_fmus_agree(fmu_dir, native_dir, name):
-    """1000 s at 0.04 s steps, misaligned, all coordinates displaced: 1e-10 of each channel's
+    """1000 s at 0.04 s steps, misaligned, all coordinates displaced, torque and force inputs: 1e-10 of each channel's
     amplitude (measured 2e-11 to 4e-11: both step exactly, their transition matrices differ by
     ~1e-15 of rounding, which accumulates over 25000 steps; over a day at 1 s steps it reaches
     4e-9, see the README)."""
-    t1, y1 = run_fmu(native_dir / f"{name}.fmu", START, 1000.0, 0.04)
-    t2, y2 = run_fmu(fmu_dir / f"{name}.fmu", START, 1000.0, 0.04)
+    from peterfmu.model import INPUTS
+    sig = np.zeros(3, dtype=[("time", float)] + [(n, float) for n in INPUTS])
+    sig["time"] = (0.0, 500.0, 1000.0)
+    sig["tau_z"] = (1e-11, -2e-11, -2e-11)   # fmpy interpolates: a torque ramp through zero
+    sig["F_x"] = (1e-8, 1e-8, 0.0)
+    t1, y1 = run_fmu(native_dir / f"{name}.fmu", START, 1000.0, 0.04, input=sig)
+    t2, y2 = run_fmu(fmu_dir / f"{name}.fmu", START, 1000.0, 0.04, input=sig)
     assert np.max(np.abs(y1 - y2) / np.max(np.abs(y2), axis=0)) < 1e-10
 
 
