@@ -108,7 +108,8 @@ class PendulumSlave(RejectingSlave):
                 description=p.description + (f" (follows {p.derived} unless set)" if p.derived else ""),
                 setter=self._setter(p.name)))
         self._u = np.zeros(len(INPUTS))
-        self._y = np.zeros(len(OUTPUTS))
+        self._u_bad = False
+        self._y = [0.0] * len(OUTPUTS)
         for i, name in enumerate(INPUTS):
             self.register_variable(Real(name, causality=Fmi2Causality.input, variability=Fmi2Variability.continuous,
                                         description=f"{'force' if name[0] == 'F' else 'torque'} on the TM along "
@@ -121,7 +122,6 @@ class PendulumSlave(RejectingSlave):
                                         getter=lambda i=i: self._y[i]))
         self.register_error_flag()
         self._stepper = None
-        self._C = None
 
     # --- variables -------------------------------------------------------------------------------
     def _setter(self, name):
@@ -133,6 +133,7 @@ class PendulumSlave(RejectingSlave):
     def _input_setter(self, i):
         def set_value(value):
             self._u[i] = value
+            self._u_bad = not all(math.isfinite(v) for v in self._u)  # checked here, not every step
         return set_value
 
     def _read_config(self) -> dict:
@@ -164,9 +165,10 @@ class PendulumSlave(RejectingSlave):
             prefix = "a_" if body == "a" else ""
             x0[k] = v[f"{prefix}{base}_start"]
             x0[n + k] = v[f"{prefix}{base}_dot_start"]
-        self._stepper = Stepper(A, B, x0)
-        self._C = C
-        self._y = C @ x0
+        self._stepper = Stepper(A, B, x0, C)
+        self._stepper.u[:] = self._u
+        self._u = self._stepper.u  # the input setters now write where the step reads
+        self._y = self._stepper.y.tolist()
 
     def do_step(self, current_time, step_size):
         self.peterfmu_error = False
@@ -174,10 +176,11 @@ class PendulumSlave(RejectingSlave):
             return self._reject("do_step called before a successful initialization")
         if not (step_size >= 0 and math.isfinite(step_size)):
             return self._reject(f"communication step size = {step_size!r} s: allowed a finite step >= 0")
-        if not np.all(np.isfinite(self._u)):
+        if self._u_bad:
             bad = [f"{n} = {u!r}" for n, u in zip(INPUTS, self._u) if not math.isfinite(u)]
             return self._reject(f"input {', '.join(bad)} at t = {current_time} s: allowed finite values")
-        self._y = self._C @ self._stepper.step(self._u, step_size)
+        self._stepper.step(None, step_size)
+        self._y = self._stepper.y.tolist()
         return True
 
     # --- FMU state: the model's own state vector, not only the registered variables --------------
@@ -186,7 +189,7 @@ class PendulumSlave(RejectingSlave):
         if self._stepper is not None:
             state["_x"] = self._stepper.x.tolist()
         state["_u"] = self._u.tolist()
-        state["_y"] = self._y.tolist()
+        state["_y"] = list(self._y)
         return state
 
     def _set_fmu_state(self, state):
@@ -196,9 +199,10 @@ class PendulumSlave(RejectingSlave):
         if x is not None and self._stepper is not None:
             self._stepper.x = np.array(x, dtype=float)
         if u is not None:
-            self._u[:] = u
+            self._u[:] = u  # in place: after initialization this is the stepper's input
+            self._u_bad = not all(math.isfinite(v) for v in self._u)
         if y is not None:
-            self._y[:] = y
+            self._y = list(y)
 
     # --- modelDescription.xml ----------------------------------------------------------------------
     def to_xml(self, model_options=dict()) -> Element:

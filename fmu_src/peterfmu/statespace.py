@@ -81,11 +81,12 @@ def zoh(A: np.ndarray, B: np.ndarray, h: float):
 
 
 class Stepper:
-    """State of ``x' = A x + B u`` advanced exactly over steps of any size.
+    """State of ``x' = A x + B u`` (and outputs ``y = C x``) advanced exactly over steps of any size.
 
-    The transition matrices are cached per step size, keyed by the step rounded
-    to :data:`STEP_DIGITS` significant digits (so a host's round-off in h reuses
-    the cache entry).
+    The transition matrices are cached per step size, keyed by the step rounded to
+    :data:`STEP_DIGITS` significant digits (so a host's round-off in h reuses the cache entry).
+    One step is one matrix-vector product with [[Phi, Gamma], [C Phi, C Gamma]] into preallocated
+    buffers (the FMU's per-step cost; the same h as last time skips the cache look-up).
 
     Parameters
     ----------
@@ -93,34 +94,75 @@ class Stepper:
         State-space matrices.
     x0 : ndarray, optional
         Initial state (zeros by default).
+    C : ndarray, optional
+        Readout; with it :attr:`y` holds the outputs after each step.
     max_cached : int
         Step sizes kept in the cache.
     """
 
-    def __init__(self, A, B, x0=None, max_cached: int = 8):
+    def __init__(self, A, B, x0=None, C=None, max_cached: int = 8):
         self.A = np.asarray(A, dtype=float)
         self.B = np.asarray(B, dtype=float)
-        self.x = np.zeros(self.A.shape[0]) if x0 is None else np.array(x0, dtype=float)
+        self.C = None if C is None else np.asarray(C, dtype=float)
+        n, m = self.B.shape
+        self._n = n
+        self._xu = np.zeros(n + m)
+        self.u = self._xu[n:]
+        """The held input (a view the caller may write into instead of passing u to :meth:`step`)."""
+        self._buf = np.zeros(n + (0 if C is None else self.C.shape[0]))
+        self.x = np.zeros(n) if x0 is None else x0
         self._cache: dict[float, tuple] = {}
         self._max = max_cached
+        self._last = (None, None)
         self.expm_count = 0
+
+    @property
+    def x(self) -> np.ndarray:
+        """The state (a view: copy it to keep it)."""
+        return self._buf[:self._n]
+
+    @x.setter
+    def x(self, value):
+        self._buf[:self._n] = value
+        if self.C is not None:
+            self._buf[self._n:] = self.C @ self._buf[:self._n]
+
+    @property
+    def y(self) -> np.ndarray:
+        """Outputs C x (a view)."""
+        return self._buf[self._n:]
 
     def matrices(self, h: float):
         """(Phi, Gamma) for step ``h`` [s] from the cache, computing them once."""
+        return self._entry(h)[0]
+
+    def _entry(self, h: float):
         key = float(f"{h:.{STEP_DIGITS - 1}e}")
         hit = self._cache.get(key)
         if hit is None:
             if len(self._cache) >= self._max:
                 self._cache.pop(next(iter(self._cache)))
-            hit = self._cache[key] = zoh(self.A, self.B, h)
+            phi, gamma = zoh(self.A, self.B, h)
+            G = np.hstack([phi, gamma])
+            if self.C is not None:
+                G = np.vstack([G, self.C @ G])
+            hit = self._cache[key] = ((phi, gamma), G)
             self.expm_count += 1
         return hit
 
     def step(self, u, h: float) -> np.ndarray:
-        """Advance by ``h`` [s] with input ``u`` held constant; returns the new state."""
-        phi, gamma = self.matrices(h)
-        self.x = phi @ self.x + gamma @ u
-        return self.x
+        """Advance by ``h`` [s] with input ``u`` held constant (None: keep :attr:`u`); returns the new
+        state (a view)."""
+        last_h, G = self._last
+        if h != last_h:
+            G = self._entry(h)[1]
+            self._last = (h, G)
+        xu = self._xu
+        xu[:self._n] = self._buf[:self._n]
+        if u is not None:
+            self.u[:] = u
+        np.dot(G, xu, out=self._buf)
+        return self._buf[:self._n]
 
 
 def simulate(A, B, C, x0, u, h: float) -> np.ndarray:
@@ -130,9 +172,10 @@ def simulate(A, B, C, x0, u, h: float) -> np.ndarray:
     -------
     ndarray, shape (N + 1, p)
     """
-    st = Stepper(A, B, x0)
+    st = Stepper(A, B, x0, C)
     u = np.atleast_2d(np.asarray(u, dtype=float))
-    ys = [C @ st.x]
+    ys = [st.y.copy()]
     for k in range(u.shape[0]):
-        ys.append(C @ st.step(u[k], h))
+        st.step(u[k], h)
+        ys.append(st.y.copy())
     return np.array(ys)
