@@ -1,0 +1,78 @@
+"""Synthetic measurements: the linear model driven by white force/torque noise, seen through white
+sensor noise, sampled exactly (issue #5, item 7: the data its tests and demo replay).
+
+Between samples the excitation is continuous white noise of one-sided level ``force_asd`` [N/sqrt(Hz)
+on each translation, N m/sqrt(Hz) on each rotation of the TM]; its exact discrete-time effect over a
+sample period T is a Gaussian state increment with covariance
+
+    Qd = int_0^T e^{A s} B W B^T e^{A^T s} ds,   W = diag(asd^2 / 2)  (two-sided PSD),
+
+obtained from one matrix exponential (Van Loan 1978). Sensor noise: white, ``sensor_asd`` per
+channel [m/sqrt(Hz) or rad/sqrt(Hz)], i.e. a standard deviation asd sqrt(fs / 2) per sample.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cholesky, expm
+
+from .model import OUTPUTS, assemble
+from .statespace import zoh
+
+DEFAULT_FORCE_ASD = (1e-12, 1e-12, 1e-12, 1e-15, 1e-15, 1e-15)
+DEFAULT_SENSOR_ASD = (1e-9, 1e-9, 1e-9, 1e-8, 1e-8, 1e-8)
+
+
+@dataclass
+class Synthetic:
+    """A synthetic record: time [s], outputs (N, 6) in :data:`OUTPUTS` order, and how it was made."""
+
+    time: np.ndarray
+    outputs: np.ndarray
+    seed: int
+    overrides: dict
+
+    def to_csv(self, path, channels=OUTPUTS):
+        """Write the contract's CSV (``time`` + ``channels``)."""
+        idx = [OUTPUTS.index(c) for c in channels]
+        np.savetxt(path, np.column_stack([self.time, self.outputs[:, idx]]), delimiter=",",
+                   header=",".join(["time", *channels]), comments="", fmt="%.17g")
+
+
+def process_noise(A, G, W, T):
+    """Covariance of the state increment over T [s] for white noise of two-sided PSD W entering by G."""
+    n = A.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = -A * T
+    M[:n, n:] = G @ W @ G.T * T
+    M[n:, n:] = A.T * T
+    E = expm(M)
+    phi = E[n:, n:].T
+    Q = phi @ E[:n, n:]
+    return 0.5 * (Q + Q.T)
+
+
+def synthesize(model="single", overrides=None, effects=(), duration=7200.0, fs=25.0, seed=1,
+               force_asd=DEFAULT_FORCE_ASD, sensor_asd=DEFAULT_SENSOR_ASD) -> Synthetic:
+    """Simulate ``duration`` [s] at ``fs`` [Hz] of the model with the given parameters and effects,
+    excited by white force/torque noise and observed with white sensor noise (reproducible by seed)."""
+    lin = assemble(model, dict(overrides or {}), effects)
+    A, B, C, _ = lin.state_space()
+    T = 1.0 / fs
+    phi, _ = zoh(A, B, T)
+    W = np.diag(np.asarray(force_asd, float) ** 2 / 2.0)
+    Q = process_noise(A, B, W, T)
+    L = cholesky(Q, lower=True)  # Q is positive definite: the noise reaches every coordinate
+    rng = np.random.default_rng(seed)
+    n = int(round(duration * fs))
+    kicks = rng.standard_normal((n, A.shape[0])) @ L.T
+    # an undamped model has no stationary state: start at rest and let the noise build the motion
+    x = np.zeros(A.shape[0])
+    states = np.empty((n, A.shape[0]))
+    for k in range(n):
+        states[k] = x
+        x = phi @ x + kicks[k]
+    sigma = np.asarray(sensor_asd, float) * np.sqrt(fs / 2.0)
+    out = states @ C.T + rng.standard_normal((n, C.shape[0])) * sigma
+    return Synthetic(np.arange(n) * T, out, seed, dict(overrides or {}))

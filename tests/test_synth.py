@@ -1,0 +1,30 @@
+"""Synthetic records (issue #5, item 7): exact noise-driven sampling, reproducible by seed."""
+import numpy as np
+import pytest
+from scipy.signal import welch
+
+from peterfmu.measurement import read_measurement
+from peterfmu.model import OUTPUTS, assemble
+from peterfmu.synth import DEFAULT_FORCE_ASD, DEFAULT_SENSOR_ASD, synthesize
+
+
+def test_same_seed_same_record_and_csv_round_trip(tmp_path):
+    a, b, c = (synthesize(duration=100.0, seed=s) for s in (3, 3, 4))
+    assert np.array_equal(a.outputs, b.outputs) and not np.array_equal(a.outputs, c.outputs)
+    a.to_csv(tmp_path / "r.csv", channels=("x", "y", "z", "eta", "phi"))       # no theta, as PETER
+    m = read_measurement(tmp_path / "r.csv")
+    assert list(m.channels) == ["x", "y", "z", "eta", "phi"] and m.fs == pytest.approx(25.0)
+    np.testing.assert_array_equal(m.channels["phi"], a.outputs[:, OUTPUTS.index("phi")])
+
+
+def test_spectrum_between_the_lines_is_the_models_response_to_the_force_noise():
+    """At 2 Hz (between the 0.57 Hz swing and the 8.5 Hz bounce) the x spectrum of a 2 h record is
+    |H_x(f)|^2 S_F + the sensor floor, H from the state-space matrices; 15 % (Welch, 56 averages)."""
+    rec = synthesize(duration=7200.0, seed=11)
+    f, p = welch(rec.outputs[:, 0], fs=25.0, nperseg=2 ** 12)
+    A, B, C, _ = assemble("single").state_space()
+    k = np.argmin(np.abs(f - 2.0))
+    H = C @ np.linalg.solve(2j * np.pi * f[k] * np.eye(len(A)) - A, B)
+    model = np.sum(np.abs(H[0]) ** 2 * np.asarray(DEFAULT_FORCE_ASD) ** 2) + DEFAULT_SENSOR_ASD[0] ** 2
+    band = slice(k - 5, k + 6)
+    assert np.mean(p[band]) == pytest.approx(model, rel=0.15)
