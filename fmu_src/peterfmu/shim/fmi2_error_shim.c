@@ -238,5 +238,8 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_se
     static fmi2DoStepTYPE *fn = NULL;
     if (fn == NULL) fn = (fmi2DoStepTYPE *)inner("fmi2DoStep");
     if (fn == NULL) return fmi2Error;
-    return raised(c, fn(c, t, h, no_set_prior));
+    fmi2Status st = fn(c, t, h, no_set_prior);
+    /* a rejected step comes back as fmi2Discard (do_step returned False): only then ask for the
+     * flag, which costs a round trip into Python; a good step stays one call */
+    return st == fmi2Discard ? raised(c, st) : st;
 }
