@@ -129,17 +129,6 @@ class _Companion(RejectingSlave):
             return self._reject(f"communication step size = {step_size!r} s: allowed a finite step >= 0")
         return True
 
-    def to_xml(self, model_options=dict()):
-        root = super().to_xml(model_options)
-        structure = root.find("ModelStructure")
-        from xml.etree.ElementTree import SubElement
-        outputs = structure.find("Outputs")
-        if outputs is not None:
-            initial = SubElement(structure, "InitialUnknowns")
-            for unknown in outputs:
-                SubElement(initial, "Unknown", index=unknown.get("index"))
-        return root
-
 
 class ControllerSlave(_Companion):
     """Sampled PD controller on phi and x with actuator saturation and additive injection inputs."""

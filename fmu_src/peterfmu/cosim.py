@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from .companions import disturbance_value, pd_step, saturate
-from .model import INPUTS, OUTPUTS, assemble
+from .model import INPUTS, OUTPUTS, assemble, initial_state
+from .parameters import Values
 from .ssp import CONNECTIONS, SCENARIO
 from .statespace import zoh
 
@@ -158,15 +159,11 @@ def closed_loop_reference(model: str = "single", scenario: dict = SCENARIO, stop
     sc = {c: dict(v) for c, v in scenario.items()}
     for c, v in (overrides or {}).items():
         sc[c].update(v)
-    pend = {k: v for k, v in sc["tm"].items()}
-    lin = assemble(model, pend)
+    values = Values(model, sc["tm"])
+    lin = assemble(model, values)
     A, B, C, _ = lin.state_space()
     phi_m, gamma = zoh(A, B, step)
-    x = np.zeros(A.shape[0])
-    n_q = len(lin.coordinates)
-    for k, coord in enumerate(lin.coordinates):
-        base, _, body = coord.partition("_")
-        x[k] = pend.get(("a_" if body == "a" else "") + base + "_start", 0.0)
+    x = initial_state(lin, values.values)
     ctl, dist = sc["controller"], sc["disturbance"]
     dp = {k: dist[k] for k in ("sine_tau_z", "sine_F_x", "sine_frequency", "noise_tau_z", "noise_F_x",
                                "sample_period")}
@@ -198,7 +195,6 @@ def closed_loop_reference(model: str = "single", scenario: dict = SCENARIO, stop
         u_ctrl = np.array(new)
         d = np.array(disturbance_value(dp, seed, t[k + 1]))
         y = C @ x
-    assert n_q  # noqa: S101 (keeps the coordinate count in view for readers)
     return t, rec
 
 

@@ -22,7 +22,7 @@ from pythonfmu.enums import Fmi2Status
 
 from . import __version__
 from .effects import resolve
-from .model import INPUT_UNITS, INPUTS, OUTPUT_UNITS, OUTPUTS, assemble
+from .model import INPUT_UNITS, INPUTS, OUTPUT_UNITS, OUTPUTS, assemble, initial_state
 from .parameters import ParameterError, Values, table
 from .statespace import Stepper
 
@@ -80,6 +80,18 @@ class RejectingSlave(Fmi2Slave):
         self.peterfmu_error = True
         return False
 
+    def to_xml(self, model_options=dict()) -> Element:
+        """pythonfmu's modelDescription plus ModelStructure/InitialUnknowns: the outputs are
+        "calculated" (from start values), which pythonfmu does not list, so fmpy validate fails."""
+        root = super().to_xml(model_options)
+        structure = root.find("ModelStructure")
+        outputs = structure.find("Outputs")
+        if outputs is not None:
+            initial = SubElement(structure, "InitialUnknowns")
+            for unknown in outputs:
+                SubElement(initial, "Unknown", index=unknown.get("index"))
+        return root
+
 
 class PendulumSlave(RejectingSlave):
     """Base of the SinglePendulum and DoublePendulum FMUs (set ``MODEL``)."""
@@ -133,8 +145,12 @@ class PendulumSlave(RejectingSlave):
     def _input_setter(self, i):
         def set_value(value):
             self._u[i] = value
-            self._u_bad = not all(math.isfinite(v) for v in self._u)  # checked here, not every step
+            self._check_inputs()
         return set_value
+
+    def _check_inputs(self):
+        """Note whether every input is finite: checked when an input is set, not at every step."""
+        self._u_bad = not all(math.isfinite(v) for v in self._u)
 
     def _read_config(self) -> dict:
         if not self.resources:
@@ -157,15 +173,7 @@ class PendulumSlave(RejectingSlave):
             self._reject(f"initialization failed: {err!r}")
             return
         A, B, C, _ = lin.state_space()
-        v = values.values
-        x0 = np.zeros(A.shape[0])
-        n = len(lin.coordinates)
-        for k, coord in enumerate(lin.coordinates):
-            base, _, body = coord.partition("_")
-            prefix = "a_" if body == "a" else ""
-            x0[k] = v[f"{prefix}{base}_start"]
-            x0[n + k] = v[f"{prefix}{base}_dot_start"]
-        self._stepper = Stepper(A, B, x0, C)
+        self._stepper = Stepper(A, B, initial_state(lin, values.values), C)
         self._stepper.u[:] = self._u
         self._u = self._stepper.u  # the input setters now write where the step reads
         self._y = self._stepper.y.tolist()
@@ -200,7 +208,7 @@ class PendulumSlave(RejectingSlave):
             self._stepper.x = np.array(x, dtype=float)
         if u is not None:
             self._u[:] = u  # in place: after initialization this is the stepper's input
-            self._u_bad = not all(math.isfinite(v) for v in self._u)
+            self._check_inputs()
         if y is not None:
             self._y = list(y)
 
@@ -231,10 +239,4 @@ class PendulumSlave(RejectingSlave):
         children = list(root)
         pos = [i for i, c in enumerate(children) if c.tag == "CoSimulation"][0] + 1
         root.insert(pos, unit_defs)
-        # outputs are "calculated" from the start parameters: list them as InitialUnknowns
-        structure = root.find("ModelStructure")
-        outputs = structure.find("Outputs")
-        initial = SubElement(structure, "InitialUnknowns")
-        for unknown in outputs:
-            SubElement(initial, "Unknown", index=unknown.get("index"))
         return root

@@ -266,6 +266,19 @@ def assemble(model: str = "single", values: Values | dict | None = None, effects
     return lin
 
 
+def initial_state(lin: LinearModel, v: dict) -> np.ndarray:
+    """State [q, q'] from the start parameters (``theta_start``, ``theta_dot_start``, ...; the
+    crossbar's carry the prefix ``a_``), displacements and rates from equilibrium."""
+    n = len(lin.coordinates)
+    x0 = np.zeros(2 * n)
+    for k, coord in enumerate(lin.coordinates):
+        base, _, body = coord.partition("_")
+        prefix = "a_" if body == "a" else ""
+        x0[k] = v[f"{prefix}{base}_start"]
+        x0[n + k] = v[f"{prefix}{base}_dot_start"]
+    return x0
+
+
 def with_terms(lin: LinearModel, **changes) -> LinearModel:
     """Copy of ``lin`` with some matrices replaced (helper for effects)."""
     return replace(lin, **changes)

@@ -87,10 +87,6 @@ class Report:
         return "\n".join(out)
 
 
-def _lines(y, fs, expected, refine=True):
-    return fit_sinusoids(y, fs, expected, refine=refine)
-
-
 def _eig_hz(lin):
     return np.sqrt(np.clip(eigh(lin.K, lin.M, eigvals_only=True), 0, None)) / (2 * np.pi)
 
@@ -110,10 +106,10 @@ def case_single_ideal(rep, fmu):
     eig = _eig_hz(assemble("single"))
     case = "SinglePendulum ideal"
     t, y = run_fmu(fmu, {"theta_start": 1e-5, "phi_start": 1e-4, "delta_start": 1e-7}, 2000.0, 0.04)
-    fit = _lines(y, 25.0, [eig[0], eig[1], eig[3]])
+    fit = fit_sinusoids(y, 25.0, [eig[0], eig[1], eig[3]])
     _check_record(rep, case + " (theta, phi, delta displaced)", fit)
     t, y2 = run_fmu(fmu, {"eta_start": 1e-5}, 500.0, 0.04)
-    fit2 = _lines(y2, 25.0, [eig[2]])
+    fit2 = fit_sinusoids(y2, 25.0, [eig[2]])
     _check_record(rep, case + " (eta displaced)", fit2)
     measured = {"torsion": fit.frequencies_hz[0], "swing y": fit.frequencies_hz[1],
                 "bounce": fit.frequencies_hz[2], "swing x": fit2.frequencies_hz[0]}
@@ -139,7 +135,7 @@ def _doublet(fmu, overrides, quick):
     else:  # a 0.01 mHz split needs a long record; 1 s steps alias the lines, which costs nothing
         t, y = run_fmu(fmu, sv, 3000.0 if quick else 6000.0, 1.0)
         fs, exp = 1.0, _alias(eig, 1.0)
-    fit = _lines(y, fs, exp)
+    fit = fit_sinusoids(y, fs, exp)
     order = np.argsort(np.abs(fit.frequencies_hz - exp[1]))[:2] if not paper else [1, 2]
     k_lo, k_hi = sorted(order, key=lambda k: abs(fit.frequencies_hz[k] - exp[1]))
     split = abs(fit.frequencies_hz[k_hi] - fit.frequencies_hz[k_lo])
@@ -294,7 +290,7 @@ def case_double(rep, fmu, quick, out):
     sv = {"theta_start": 1e-5, "eta_start": 2e-5, "phi_start": 1e-4, "delta_start": 1e-7,
           "a_phi_start": 1e-4, "a_theta_start": 1e-6, "a_delta_start": 1e-8}
     t, y = run_fmu(fmu, sv, 2000.0 if quick else 4000.0, 0.04)
-    fit = _lines(y, 25.0, eig)
+    fit = fit_sinusoids(y, 25.0, eig)
     _check_record(rep, case, fit)
     names = [m.name for m in normal_modes(lin)]
     for name, e, f in zip(names, eig, fit.frequencies_hz):
@@ -356,11 +352,11 @@ def case_steps_and_inputs(rep, fmu):
     v = Values("single").values
     tau = 1e-12
     t, y = run_fmu(fmu, {}, 3000.0, 0.04, input=_constant_input("tau_z", tau, 3000.0))
-    fit = _lines(y, 25.0, [_eig_hz(assemble("single"))[0]])
+    fit = fit_sinusoids(y, 25.0, [_eig_hz(assemble("single"))[0]])
     rep.add(case, "static torsion tau_z / kappa_t [rad]", tau / v["kappa_t"], fit.offset[IPH], 1e-8)
     F = 1e-9
     t, y = run_fmu(fmu, {}, 300.0, 0.04, input=_constant_input("F_x", F, 300.0))
-    fit = _lines(y, 25.0, [_eig_hz(assemble("single"))[2]])
+    fit = fit_sinusoids(y, 25.0, [_eig_hz(assemble("single"))[2]])
     rep.add(case, "static swing offset x = F_x l_c / (m g) [m]", F * v["l_c"] / (v["m"] * v["g"]),
             fit.offset[IX], 1e-8)
 
@@ -372,7 +368,7 @@ def case_long_run(rep, fmu, quick):
     t, y = run_fmu(fmu, sv, days * 86400.0, 1.0)
     exp = _alias(_eig_hz(assemble("single", PAPER)), 1.0)
     w = 6000
-    first, last = _lines(y[:w], 1.0, exp), _lines(y[-w:], 1.0, exp)
+    first, last = fit_sinusoids(y[:w], 1.0, exp), fit_sinusoids(y[-w:], 1.0, exp)
     lin = assemble("single", PAPER)
     omega = 2 * np.pi * _eig_hz(lin)
     # modal energy ~ omega^2 A^2 in the channel where each line is largest
