@@ -1,4 +1,7 @@
 """Shared fixtures: the FMUs are built once per test session into a temporary folder."""
+import os
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")  # tiny matrices: threaded BLAS only slows the parallel fits
 import pytest
 
 from peterfmu.build import build_fmus

@@ -8,7 +8,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+
+# the model's matrices are tiny: threaded BLAS only makes the parallel candidate fits fight
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 from .parameters import ParameterError, Values, parse_assignment, table
 
@@ -190,6 +195,128 @@ def cmd_cosim(args) -> int:
     return 0
 
 
+def _measurement(args):
+    from .measurement import read_measurement
+    return read_measurement(args.data, gaps=args.gaps)
+
+
+def _overrides(args, effects=()):
+    """--set (table rows and the effects' own) and --paper-eq1 as a dict."""
+    from .effects import resolve
+    extra = tuple(r for e in resolve(effects) for r in e.params)
+    out = dict(parse_assignment(s, args.model, extra) for s in (args.set or []))
+    if getattr(args, "paper_eq1", False):
+        out["paper_eq1"] = True
+    return out
+
+
+def _load_effect_files(args):
+    from .effects import load_effect_file
+    for f in getattr(args, "effect_file", None) or ():
+        load_effect_file(f)
+
+
+def _progress(args):
+    if getattr(args, "quiet", False):
+        return None
+    return lambda line: print(line, file=sys.stderr, flush=True)
+
+
+def cmd_compare(args) -> int:
+    """The model (with --effect ...) fitted to a record and compared with it."""
+    from .compare import Problem
+    from .effects import resolve
+
+    _load_effect_files(args)
+    effects = tuple(args.effect or ())
+    overrides = _overrides(args, effects)
+    pb = Problem(_measurement(args), args.model, overrides)
+    names = tuple(n for e in resolve(effects) for n in e.fit_names())
+    cmp = pb.evaluate(pb.fit(effects, names))
+    if args.report:
+        from .report import write_compare_report
+        path = write_compare_report(pb, cmp, args.report)
+        print(f"wrote {path}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"error": cmp.error, "effects": list(effects),
+                          "parameters": {k: float(v) for k, v in cmp.fit.parameters.items()},
+                          "by_channel": cmp.by_channel,
+                          "lines": [ln.as_dict() for ln in cmp.lines], "modes": cmp.modes,
+                          "mismatches": [m.as_dict() for m in cmp.mismatches],
+                          "unexplained": cmp.unexplained()}))
+        return 0
+    from .report import _breakdown, _lines_table
+    print(f"error {cmp.error:.4g}  (about 1: the model explains the record to its noise)")
+    for k, v in cmp.fit.parameters.items():
+        print(f"  {k} = {v:.6g}")
+    print("\n".join(_lines_table(cmp)))
+    print("\nerror per channel and band:")
+    print("\n".join(_breakdown(cmp)))
+    return 0
+
+
+def cmd_diagnose(args) -> int:
+    """Which effects does the record need? (forward selection, see peterfmu.diagnose)"""
+    from .diagnose import diagnose, format_diagnosis
+
+    _load_effect_files(args)
+    d = diagnose(_measurement(args), args.model, _overrides(args), names=args.candidate,
+                 progress=_progress(args), workers=args.workers)
+    if args.report:
+        from .report import write_diagnosis_report
+        path = write_diagnosis_report(d, args.report)
+        print(f"wrote {path}", file=sys.stderr)
+    print(json.dumps(d.as_json()) if args.json else format_diagnosis(d))
+    return 0
+
+
+def cmd_fit(args) -> int:
+    """Estimates, standard errors and correlations of the chosen effects' parameters."""
+    from .fitting import fit
+
+    _load_effect_files(args)
+    effects = tuple(args.effect or ())
+    res = fit(_measurement(args), effects, tuple(args.param or ()), args.model, _overrides(args, effects))
+    if args.json:
+        print(json.dumps(res.as_json()))
+        return 0
+    print(f"error {res.error:.4g}")
+    print(f"{'parameter':<14}{'estimate':>16}{'sigma':>12}")
+    for n in res.names:
+        print(f"{n:<14}{res.values[n]:>16.8g}{res.errors[n]:>12.3g}")
+    if len(res.names) > 1:
+        print("correlation:")
+        for n, row in zip(res.names, res.correlation):
+            print(f"  {n:<12}" + " ".join(f"{c:7.3f}" for c in row))
+    return 0
+
+
+def cmd_synth(args) -> int:
+    """A synthetic record of the model with hidden effects (CSV or HDF5 by the suffix)."""
+    from .effects import resolve
+    from .model import OUTPUTS
+    from .synth import synthesize
+
+    _load_effect_files(args)
+    effects = tuple(args.effect or ())
+    for name, value in (("--duration", args.duration), ("--fs", args.fs)):
+        if not value > 0:
+            raise UserError(f"{name} {value!r}: allowed a positive number")
+    chans = args.channels or list(OUTPUTS)
+    bad = [c for c in chans if c not in OUTPUTS]
+    if bad:
+        raise UserError(f"--channels {', '.join(bad)}: allowed " + ", ".join(OUTPUTS))
+    syn = synthesize(args.model, _overrides(args, effects), resolve(effects), duration=args.duration, fs=args.fs,
+                     seed=args.seed, **({"force_asd": tuple(args.force_asd)} if args.force_asd else {}),
+                     **({"sensor_asd": tuple(args.sensor_asd)} if args.sensor_asd else {}))
+    if args.out.endswith((".h5", ".hdf5")):
+        syn.to_hdf5(args.out, chans)
+    else:
+        syn.to_csv(args.out, chans)
+    print(f"wrote {args.out}: {len(syn.time)} samples of {', '.join(chans)}", file=sys.stderr)
+    return 0
+
+
 def cmd_demo(args) -> int:
     """The main job: build the FMUs, print the eigenfrequency tables, check the FMU against them."""
     from .demo import run_demo
@@ -239,6 +366,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_fit_crossbar)
 
+    def data_args(p, effects=True):
+        p.add_argument("data", help="measurement: CSV (time + any of x y z theta eta phi) or HDF5")
+        _add_model_args(p)
+        p.add_argument("--gaps", choices=("segment", "refuse"), default="segment",
+                       help="NaN samples: analyse the stretches between them (default) or refuse the file")
+        p.add_argument("--effect-file", action="append", help="a Python file defining Effect subclasses")
+        if effects:
+            p.add_argument("--effect", action="append", help="effect added to the model (repeatable)")
+
+    p = sub.add_parser("compare", help="the model fitted to a measurement: error, where it fails")
+    data_args(p)
+    p.add_argument("--report", help="folder for report.md and plots")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("diagnose", help="which effects a measurement needs (forward selection)")
+    data_args(p, effects=False)
+    p.add_argument("--candidate", action="append", help="try only these candidates (default: all)")
+    p.add_argument("--workers", type=int, default=None, help="processes for the candidate fits (default: CPUs)")
+    p.add_argument("--report", help="folder for report.md and plots")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=cmd_diagnose)
+
+    p = sub.add_parser("fit", help="fit effects' parameters with standard errors and correlations")
+    data_args(p)
+    p.add_argument("--param", action="append", help="also re-estimate this table parameter (repeatable)")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("synth", help="a synthetic record with hidden effects")
+    p.add_argument("out", help="output file: .csv, or .h5/.hdf5")
+    _add_model_args(p)
+    p.add_argument("--effect", action="append", help="hidden effect (its parameters by --set, repeatable)")
+    p.add_argument("--effect-file", action="append", help="a Python file defining Effect subclasses")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--duration", type=float, default=7200.0, help="record length [s]")
+    p.add_argument("--fs", type=float, default=25.0, help="sample rate [Hz]")
+    p.add_argument("--channels", nargs="+", help="channels written (default all six)")
+    p.add_argument("--force-asd", type=float, nargs=6, metavar="ASD",
+                   help="white force/torque noise on F_x F_y F_z tau_x tau_y tau_z [N or N m per sqrt(Hz)]")
+    p.add_argument("--sensor-asd", type=float, nargs=6, metavar="ASD",
+                   help="white sensor noise on x y z theta eta phi [m or rad per sqrt(Hz)]")
+    p.set_defaults(func=cmd_synth)
+
     p = sub.add_parser("demo", help="main job: build, eigenfrequency tables, FMU check")
     p.add_argument("--out", default="build")
     p.set_defaults(func=cmd_demo)
@@ -248,9 +420,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from .measurement import DataError
     try:
         return args.func(args)
-    except (ParameterError, UserError, FileNotFoundError) as err:
+    except (ParameterError, UserError, FileNotFoundError, DataError) as err:
         print(f"peterfmu {args.command}: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:  # output piped into head & co.

@@ -9,6 +9,7 @@ and the parameter values, and returns the modified model.
 from __future__ import annotations
 
 import importlib.util
+import math
 from pathlib import Path
 
 from .parameters import ParameterError, Param
@@ -30,10 +31,28 @@ class Effect:
     name = "effect"
     params: tuple[Param, ...] = ()
     explanation = ""
+    fit: tuple[str, ...] | None = None
+    """Parameters a fit of this effect frees (default: all of ``params``; may name table rows)."""
+    search: dict = {}
+    """Per fitted parameter, the range (lo, hi) of a coarse start grid, or absent: start at the
+    default and refine locally (for parameters the likelihood is smooth in)."""
+    degeneracy = ""
+    """What this effect cannot be told apart from in one run (printed with the diagnosis)."""
+    readout_only = False
+    """True when the effect leaves the frequencies alone (its start grid is ranked by the likelihood
+    directly, not by the line positions)."""
 
-    def apply(self, lin, values):  # pragma: no cover - interface
-        """Return ``lin`` with this effect's terms added."""
-        raise NotImplementedError
+    def fit_names(self) -> tuple[str, ...]:
+        return tuple(self.fit) if self.fit is not None else tuple(p.name for p in self.params)
+
+    def adjust(self, values: dict) -> dict:
+        """Parameter values the assembly uses (default: unchanged); for effects that act through
+        the nominal parameters (e.g. moments of inertia)."""
+        return values
+
+    def apply(self, lin, values):
+        """Return ``lin`` with this effect's terms added (default: unchanged)."""
+        return lin
 
 
 CATALOGUE: dict[str, type] = {}
@@ -96,6 +115,8 @@ class SensorCrosstalk(Effect):
                    "same frequencies, lines appear in new channels, no splitting")
     params = tuple(Param(f"xtalk_r{a}", 0.0, "rad", -0.2, 0.2, f"rotation of the sensor frame about {a}",
                          "effect default: off") for a in "xyz")
+    search = {f"xtalk_r{a}": (-0.05, 0.05) for a in "xyz"}
+    readout_only = True
 
     def apply(self, lin, values):
         import numpy as np
@@ -103,3 +124,160 @@ class SensorCrosstalk(Effect):
         mix = np.eye(3) - _skew([values[p.name] for p in self.params])
         block = np.kron(np.eye(2), mix)
         return with_terms(lin, Cq=block @ lin.Cq, Cv=block @ lin.Cv)
+
+
+@register
+class Misalignment(Effect):
+    """TM principal axes tilted from the fibre by theta0 (about x) and eta0 (about y), seed paper
+    eq. (1). The angles are table parameters; this effect only frees them in a fit.
+
+    Under ``paper_eq1`` they split the swing into a doublet of dnu ~ 10.8 Hz/rad^2 (theta0^2 + eta0^2)
+    with a Lissajous tilt -arctan(eta0/theta0) and put the swing into phi and z. In the consistent
+    linearization the fibre tilts until the centre of mass is below P1, and the same angles barely
+    split the swing (0.008 mHz at 36/-8.4 mrad): misalignment is then detectable only through the
+    small channel content it adds, in very long, quiet records. phi0 acts only if I11 != I22 and is
+    not fitted.
+    """
+
+    name = "misalignment"
+    explanation = ("TM principal axes tilted from the fibre by theta0, eta0 (paper eq. 1); under eq. (1) a "
+                   "tilted swing doublet with phi and z at the swing frequency, in the consistent model a "
+                   "tilted equilibrium and almost no splitting")
+    fit = ("theta0", "eta0")
+    search = {"theta0": (-0.06, 0.06), "eta0": (-0.06, 0.06)}
+    degeneracy = "(theta0, eta0) and (-theta0, -eta0) give the same doublet; only channel phases tell them apart"
+
+
+def _swing_pair(lin):
+    """Indices of the TM's swing coordinates (theta, eta) in ``lin``."""
+    names = lin.coordinates
+    th = next(i for i, c in enumerate(names) if c in ("theta", "theta_b"))
+    et = next(i for i, c in enumerate(names) if c in ("eta", "eta_b"))
+    return th, et
+
+
+@register
+class SwingAnisotropy(Effect):
+    """Swing restoring stiffness larger by the fraction ``aniso_eps`` along the horizontal direction
+    at ``aniso_alpha`` from x towards y (an anisotropic fibre clamp or support).
+
+    Adds (eps K_theta_theta) (w . q)^2 / 2 to the potential with w = (sin alpha, -cos alpha) in
+    (theta, eta): the horizontal displacement l_c (-eta, theta) projected on (cos alpha, sin alpha).
+    The swing becomes a doublet split by ~eps/2 of the swing frequency whose upper line moves along
+    alpha (the Lissajous tilt). No new channels.
+    """
+
+    name = "swing_anisotropy"
+    explanation = ("swing stiffness differs along two horizontal axes (anisotropic clamp or support): a swing "
+                   "doublet split by eps/2 of its frequency, Lissajous figure tilted by alpha, no new channels")
+    params = (Param("aniso_eps", 0.0, "1", 0.0, 0.5, "fractional extra swing stiffness along aniso_alpha",
+                    "effect default: off"),
+              Param("aniso_alpha", 0.0, "rad", -math.pi / 2, math.pi / 2,
+                    "direction of the stiffer swing axis, from x towards y", "effect default: 0"))
+    search = {"aniso_eps": (0.0, 0.08), "aniso_alpha": (-math.pi / 2, math.pi / 2)}
+    degeneracy = "eps and an eq. (1) misalignment give the same doublet; only the phi and z channels differ"
+
+    def apply(self, lin, values):
+        import numpy as np
+        from .model import with_terms
+        th, et = _swing_pair(lin)
+        a = values["aniso_alpha"]
+        w = np.zeros(len(lin.coordinates))
+        w[th], w[et] = math.sin(a), -math.cos(a)
+        K = lin.K + values["aniso_eps"] * lin.K[th, th] * np.outer(w, w)
+        return with_terms(lin, K=K)
+
+
+_FAMILIES = ("swing", "torsion", "bounce")
+
+
+@register
+class Damping(Effect):
+    """Viscous modal damping per mode family: each undamped mode of the family gets the damping ratio
+    loss/2, i.e. a quality factor Q = 1/loss (C = M V diag(loss omega) V^T M with V the mass-normalised
+    modes).
+
+    Viscous, not structural: a structural loss angle phi (K (1 + i phi)) has no causal time-domain
+    form for an FMU; for one line it is the same as viscous damping with loss = phi at that line's
+    frequency. A width shows only when it exceeds the record's resolution: loss > ~1 / (f T) for a
+    line at f in a stretch of T seconds.
+    """
+
+    name = "damping"
+    explanation = ("energy loss in the fibre or by gas: each line of a family (swing, torsion, bounce) gets a "
+                   "width f/Q; viscous, Q = 1/loss; visible only when f/Q exceeds the record's resolution")
+    params = tuple(Param(f"loss_{fam}", 0.0, "1", 0.0, 1.0, f"1/Q of the {fam} modes (viscous)",
+                         "effect default: off (undamped)") for fam in _FAMILIES)
+    degeneracy = "a width from damping and one from an unresolved doublet look alike in a short record"
+
+    def apply(self, lin, values):
+        import numpy as np
+        from scipy.linalg import eigh
+        from .model import with_terms
+        w2, V = eigh(lin.K, lin.M)
+        omega = np.sqrt(np.clip(w2, 0.0, None))
+        base = [lin.coordinates[int(np.argmax(np.abs(V[:, k] * (lin.M @ V[:, k]))))].split("_")[0]
+                for k in range(len(w2))]
+        fam = {"theta": "swing", "eta": "swing", "phi": "torsion", "delta": "bounce"}
+        loss = np.array([values[f"loss_{fam[b]}"] for b in base])
+        MV = lin.M @ V
+        return with_terms(lin, C=lin.C + MV @ np.diag(loss * omega) @ MV.T)
+
+
+@register
+class InertiaAsymmetry(Effect):
+    """Different swing moments of inertia: I11 + I_asym / 2 and I22 - I_asym / 2 (the mean kept).
+
+    Splits the swing into an x and a y line (no Lissajous tilt, unless phi0 turns the axes) by a
+    relative ~I_asym / (2 (I + m l_cm^2)): for the paper's TM at most 3e-4 (|I_asym| <= I33 by the
+    triangle inequality), 0.17 mHz, so it needs records of hours and strong swings.
+    """
+
+    name = "inertia_asymmetry"
+    explanation = ("I11 != I22: the two swings differ slightly in frequency (x and y lines, untilted); "
+                   "tiny for a TM whose swing inertia is mostly m l_cm^2")
+    params = (Param("I_asym", 0.0, "kg.m2", -1.0, 1.0, "I11 - I22 (their mean kept)", "effect default: off"),)
+    search = {"I_asym": (-3.6e-5, 3.6e-5)}
+    degeneracy = "shifts the x and y swings apart, as a swing_anisotropy at alpha = 0 or 90 deg would"
+
+    def adjust(self, values):
+        out = dict(values)
+        out["I11"] = values["I11"] + values["I_asym"] / 2
+        out["I22"] = values["I22"] - values["I_asym"] / 2
+        if min(out["I11"], out["I22"]) <= 0:
+            raise ParameterError(f"parameter I_asym = {values['I_asym']!r} [kg.m2] makes a moment of inertia "
+                                 f"non-positive: allowed |I_asym| < 2 min(I11, I22)")
+        from .parameters import check_consistency
+        check_consistency(out)
+        return out
+
+
+@register
+class LeverCoupling(Effect):
+    """The rotation readout sees the TM's horizontal displacement: phi_measured = phi + lever_kx x +
+    lever_ky y (an optical lever or capacitive pick-up whose torsion reading moves with the cube, e.g.
+    a beam hitting the mirror off its axis).
+
+    Same frequencies, no splitting: the swing lines appear in phi, in proportion to the displacement
+    along (lever_kx, lever_ky); a swing mode moving perpendicular to that direction stays out of phi.
+    Under the paper's eq. (1) a misalignment makes the same pattern from the dynamics; only the
+    doublet's other channels tell them apart.
+    """
+
+    name = "lever_coupling"
+    explanation = ("the torsion readout picks up the TM's horizontal displacement (optical lever or pick-up "
+                   "off axis): swing lines in phi, no new frequencies")
+    params = (Param("lever_kx", 0.0, "rad/m", -1e3, 1e3, "phi readout per metre of x displacement",
+                    "effect default: off"),
+              Param("lever_ky", 0.0, "rad/m", -1e3, 1e3, "phi readout per metre of y displacement",
+                    "effect default: off"))
+    degeneracy = "under eq. (1), a misalignment puts the swing into phi in a similar pattern"
+    search = {"lever_kx": (-30.0, 30.0), "lever_ky": (-30.0, 30.0)}
+    readout_only = True
+
+    def apply(self, lin, values):
+        from .model import with_terms
+        Cq, Cv = lin.Cq.copy(), lin.Cv.copy()
+        Cq[5] += values["lever_kx"] * lin.Cq[0] + values["lever_ky"] * lin.Cq[1]
+        Cv[5] += values["lever_kx"] * lin.Cv[0] + values["lever_ky"] * lin.Cv[1]
+        return with_terms(lin, Cq=Cq, Cv=Cv)

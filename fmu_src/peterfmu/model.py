@@ -245,6 +245,8 @@ def assemble(model: str = "single", values: Values | dict | None = None, effects
     if not isinstance(values, Values):
         values = Values(model, dict(values or {}), extra=tuple(r for e in effects for r in e.params))
     v = values.values
+    for effect in effects:  # effects acting through the nominal parameters (e.g. I11 != I22)
+        v = effect.adjust(v)
     names = coordinates(model)
     n = len(names)
     if v["paper_eq1"]:

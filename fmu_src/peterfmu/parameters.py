@@ -252,8 +252,10 @@ def check_consistency(v: dict) -> None:
                              f"allowed l_c > l0 = {v['l0']!r} m")
 
 
-def parse_assignment(text: str, model: str = "single") -> tuple[str, float | bool]:
+def parse_assignment(text: str, model: str = "single", extra=()) -> tuple[str, float | bool]:
     """Parse ``NAME=VALUE`` (from ``--set``) against the table.
+
+    ``extra`` are rows of effects (see :mod:`peterfmu.effects`) that may be set too.
 
     Raises
     ------
@@ -264,6 +266,7 @@ def parse_assignment(text: str, model: str = "single") -> tuple[str, float | boo
         raise ParameterError(f"--set {text!r} is not NAME=VALUE (e.g. --set theta0=0.036)")
     name, raw = (s.strip() for s in text.split("=", 1))
     rows = {p.name: p for p in table(model)}
+    rows.update({p.name: p for p in extra})
     if name not in rows:
         raise ParameterError(f"--set {text!r}: parameter {name!r} is unknown for the {model} model: allowed "
                              + ", ".join(rows))

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import cholesky, expm
 
-from .model import OUTPUTS, assemble
+from .model import OUTPUTS, assemble, initial_state
+from .parameters import Values
 from .statespace import zoh
 
 DEFAULT_FORCE_ASD = (1e-12, 1e-12, 1e-12, 1e-15, 1e-15, 1e-15)
@@ -39,6 +40,16 @@ class Synthetic:
         np.savetxt(path, np.column_stack([self.time, self.outputs[:, idx]]), delimiter=",",
                    header=",".join(["time", *channels]), comments="", fmt="%.17g")
 
+    def to_hdf5(self, path, channels=OUTPUTS, dtype="float64"):
+        """Write the HDF5 layout :func:`peterfmu.measurement.read_hdf5` reads: one dataset per channel
+        plus ``time``, compressed; ``dtype="float32"`` halves the file (7 significant digits)."""
+        import h5py
+        with h5py.File(path, "w") as f:
+            f.create_dataset("time", data=self.time)
+            for c in channels:
+                f.create_dataset(c, data=self.outputs[:, OUTPUTS.index(c)].astype(dtype), compression="gzip",
+                                 shuffle=True)
+
 
 def process_noise(A, G, W, T):
     """Covariance of the state increment over T [s] for white noise of two-sided PSD W entering by G."""
@@ -57,7 +68,8 @@ def synthesize(model="single", overrides=None, effects=(), duration=7200.0, fs=2
                force_asd=DEFAULT_FORCE_ASD, sensor_asd=DEFAULT_SENSOR_ASD) -> Synthetic:
     """Simulate ``duration`` [s] at ``fs`` [Hz] of the model with the given parameters and effects,
     excited by white force/torque noise and observed with white sensor noise (reproducible by seed)."""
-    lin = assemble(model, dict(overrides or {}), effects)
+    values = Values(model, dict(overrides or {}), extra=tuple(r for e in effects for r in e.params))
+    lin = assemble(model, values, effects)
     A, B, C, _ = lin.state_space()
     T = 1.0 / fs
     phi, _ = zoh(A, B, T)
@@ -67,8 +79,9 @@ def synthesize(model="single", overrides=None, effects=(), duration=7200.0, fs=2
     rng = np.random.default_rng(seed)
     n = int(round(duration * fs))
     kicks = rng.standard_normal((n, A.shape[0])) @ L.T
-    # an undamped model has no stationary state: start at rest and let the noise build the motion
-    x = np.zeros(A.shape[0])
+    # an undamped model has no stationary state: start from the *_start parameters (rest by
+    # default) and let the noise build the motion
+    x = initial_state(lin, values.values)
     states = np.empty((n, A.shape[0]))
     for k in range(n):
         states[k] = x
@@ -76,3 +89,10 @@ def synthesize(model="single", overrides=None, effects=(), duration=7200.0, fs=2
     sigma = np.asarray(sensor_asd, float) * np.sqrt(fs / 2.0)
     out = states @ C.T + rng.standard_normal((n, C.shape[0])) * sigma
     return Synthetic(np.arange(n) * T, out, seed, dict(overrides or {}))
+
+
+def as_measurement(syn: Synthetic, channels=OUTPUTS, path="<synthetic>"):
+    """The record as a :class:`~peterfmu.measurement.Measurement` (only ``channels``)."""
+    from .measurement import Measurement
+    cols = {c: syn.outputs[:, OUTPUTS.index(c)] for c in OUTPUTS if c in channels}
+    return Measurement(path, 1.0 / (syn.time[1] - syn.time[0]), float(syn.time[0]), cols, [(0, len(syn.time))])

@@ -1,0 +1,450 @@
+"""Model vs measurement (issue #5): fit, score and explain where a model fails.
+
+The **error** of a model on a record is its Whittle deviance summed over all bins of the record's
+Welch spectra, divided by the deviance a correct model is expected to have (complex Wishart,
+:func:`~peterfmu.likelihood.expected_deviance`):
+
+    error = sum_b 2 nu [tr(S_b^-1 P_b) - log det(S_b^-1 P_b) - nc] / (nb E[d]),
+
+so it is >= 0, about 1 when the model explains the record down to its noise and grows with every
+line the model misses, misplaces or puts in the wrong channels. It is comparable between models on
+the same record (same bins, same normalisation). Model selection uses the likelihood itself (see
+:mod:`peterfmu.diagnose`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize, minimize_scalar
+
+from .effects import CATALOGUE, resolve
+from .likelihood import Whittle, active_bins, deviance, expected_deviance, modal, noise_floor
+from .lines import Line, find_lines, local_continuum, peak_shape
+from .model import OUTPUTS, assemble
+from .parameters import ParameterError, Values, table
+from .spectral import cross_spectra, mode_kernels
+
+REESTIMATES = {
+    "single": ("kappa_t", "kappa_b", "l0", "l1", "l_c", "I33", "m"),
+    "double": ("kappa_t", "kappa_b", "l0", "l1", "l_c", "I33", "m", "a_kappa_t", "a_l0", "a_m"),
+}
+"""Nominal parameters offered as re-estimate candidates (each named by the parameter itself)."""
+REESTIMATE_DEGENERACY = {
+    "kappa_t": "the torsion line fixes kappa_t / I33 only (an added torsional stiffness, e.g. electrostatic, "
+               "is the same as a larger kappa_t in one run)",
+    "I33": "the torsion line fixes kappa_t / I33 only",
+    "kappa_b": "the bounce line fixes kappa_b / m only",
+    "m": "the bounce line fixes kappa_b / m; the swing hardly depends on m",
+    "l0": "the swing fixes mostly l0 + l1",
+    "l1": "the swing fixes mostly l0 + l1",
+    "l_c": "only the ratio of the translations to the swing angles shows l_c",
+}
+CORE_HALO = 12
+"""Half-width [bins] of the line cores the parameter searches run on."""
+BANDS_HZ = (0.0, 0.01, 0.1, 1.0, 3.0, np.inf)
+"""Band edges of the error breakdown [Hz]."""
+
+
+@dataclass
+class Candidate:
+    """Something that may be missing from a model: an effect, or a re-estimate of a parameter.
+
+    Attributes
+    ----------
+    name : str
+        Effect name or parameter name.
+    effects : tuple of str
+        Effects it adds to the model.
+    fit : tuple of str
+        Parameters it frees.
+    explanation, degeneracy : str
+        What it is physically; what it cannot be told apart from.
+    """
+
+    name: str
+    effects: tuple
+    fit: tuple
+    explanation: str = ""
+    degeneracy: str = ""
+
+
+def candidates(model: str = "single") -> list[Candidate]:
+    """The catalogue's effects (including user effects loaded so far) and the re-estimates."""
+    out = []
+    for name, cls in CATALOGUE.items():
+        e = cls()
+        out.append(Candidate(name, (name,), e.fit_names(), e.explanation, e.degeneracy))
+    rows = {p.name: p for p in table(model)}
+    for name in REESTIMATES[model]:
+        out.append(Candidate(name, (), (name,), f"re-estimate of {name} ({rows[name].description})",
+                             REESTIMATE_DEGENERACY.get(name, "")))
+    return out
+
+
+def candidate(name: str, model: str = "single") -> Candidate:
+    """One candidate by name (an effect or a parameter)."""
+    found = {c.name: c for c in candidates(model)}
+    if name not in found:
+        raise ParameterError(f"candidate {name!r} is unknown for the {model} model: allowed " + ", ".join(found))
+    return found[name]
+
+
+@dataclass
+class Fit:
+    """A model fitted to a record: which effects, the fitted parameters, the likelihood."""
+
+    effects: tuple
+    parameters: dict
+    loglike: float
+    nuisance: object = None
+    n_fitted: int = 0
+
+
+class Problem:
+    """A record and a model family: everything needed to fit and score variants of the model.
+
+    Parameters
+    ----------
+    measurement : Measurement
+        The record.
+    model : {"single", "double"}
+    overrides : dict
+        Fixed parameter values (``--set``, ``paper_eq1``).
+    """
+
+    def __init__(self, measurement, model="single", overrides=None, nperseg=None):
+        self.m = measurement
+        self.model = model
+        self.overrides = dict(overrides or {})
+        self.channels = tuple(measurement.channels)
+        self.index = [OUTPUTS.index(c) for c in self.channels]
+        self.spectra = cross_spectra(measurement.array(), measurement.fs, self.channels,
+                                     segments=measurement.segments, nperseg=nperseg)
+        self.lines = find_lines(self.spectra)
+        self.floor = noise_floor(self.spectra)
+        base = self.modal(())
+        self.active = active_bins(self.spectra, base.freqs_hz)
+        self.whittle = Whittle(self.spectra, self.active)
+        # the searches run on the line cores only, with the sensor noise held
+        core = np.zeros(len(self.spectra.freqs), bool)
+        for f in [ln.frequency_hz for ln in self.lines] + list(base.freqs_hz):
+            k = int(round(f / self.spectra.df)) - self.spectra.first_bin
+            core[max(k - CORE_HALO, 0):max(k + CORE_HALO + 1, 0)] = True
+        self.core = Whittle(self.spectra, core)
+        self.noise = np.log(self.floor / self.spectra.window_power)
+        nf = self.whittle.fit_nuisance(base, start=self.core.fit_nuisance(base, noise=self.noise, tol=1e-8))
+        self._start = nf
+        self.noise = nf.log_noise
+
+    # -- models -------------------------------------------------------------------------------
+    def values(self, effects, params=None) -> Values:
+        extra = tuple(r for e in resolve(effects) for r in e.params)
+        return Values(self.model, {**self.overrides, **(params or {})}, extra=extra)
+
+    def linear(self, effects, params=None):
+        return assemble(self.model, self.values(effects, params), resolve(effects))
+
+    def modal(self, effects, params=None):
+        return modal(self.linear(effects, params), self.spectra, self.index)
+
+    def profile(self, effects, params=None, start=None, core=False):
+        """Log-likelihood maximised over the nuisance, and the nuisance fit (``core``: on the line
+        cores with the sensor noise held, for searches)."""
+        md = self.modal(effects, params)
+        if core:  # cold starts: the nuisance has local optima, a warm start would make the search path-dependent
+            nf = self.core.fit_nuisance(md, start=None, noise=self.noise, tol=1e-8)
+        else:
+            # the full fit from this model's own line-core fit: the full nuisance problem has local
+            # optima a cold start falls into
+            start = start if start is not None else self.core.fit_nuisance(md, noise=self.noise, tol=1e-8)
+            nf = self.whittle.fit_nuisance(md, start=start)
+        return nf.loglike, nf
+
+    def bounds(self, effects, name):
+        rows = dict(self.values(effects).rows)
+        p = rows[name]
+        span = p.upper - p.lower
+        eps = 1e-9 * span if p.lower_open or p.upper_open else 0.0
+        return p.lower + eps, p.upper - eps
+
+    # -- fitting ------------------------------------------------------------------------------
+    def line_mismatch(self, effects, params) -> float:
+        """Cheap pre-score: squared distance [bins, capped at 3] of each data line to the nearest mode."""
+        try:
+            f = self.modal(effects, params).freqs_hz
+        except (ParameterError, np.linalg.LinAlgError):
+            return np.inf
+        d = np.array([np.min(np.abs(f - ln.frequency_hz)) / self.spectra.df for ln in self.lines] or [0.0])
+        return float(np.sum(np.minimum(d, 3.0) ** 2))
+
+    def _starts(self, effects, names, base_params, limit=2):
+        """Starting points: a grid over the searched parameters (effects' ``search`` ranges, +-30 %
+        for a re-estimate) ranked by :meth:`line_mismatch`, the defaults for the rest."""
+        effs = resolve(effects)
+        search = {k: v for e in effs for k, v in e.search.items() if k in names}
+        v0 = self.values(effects, base_params).values
+        for n in names:
+            if not any(n in e.fit_names() for e in effs):  # a re-estimate of a nominal parameter
+                search[n] = (v0[n] * 0.7, v0[n] * 1.4)
+        if not search:
+            return [dict(base_params)]
+        readout = all(e.readout_only for e in effs) and effs
+        n_axis = {1: 121, 2: 13}.get(len(search), 7) if not readout else {1: 9, 2: 5}.get(len(search), 3)
+        axes = {k: np.unique(np.r_[np.linspace(lo, hi, n_axis), v0[k]]) for k, (lo, hi) in search.items()}
+        grid = np.meshgrid(*axes.values(), indexing="ij")
+        pts = [dict(zip(axes, vals)) for vals in zip(*(g.ravel() for g in grid))]
+        if readout:  # the line positions do not move: every grid point is a tie for them
+            pts = pts[:: max(1, len(pts) // 27)]
+        x_def = np.array([v0[k] for k in search])
+        span = np.array([hi - lo for lo, hi in search.values()])
+        # ties (a grid the line positions do not care about) go to the point nearest the defaults
+        scored = sorted(((self.line_mismatch(effects, {**base_params, **p}),
+                          float(np.sum(((np.array(list(p.values())) - x_def) / span) ** 2)), i)
+                         for i, p in enumerate(pts)))
+        good = [i for sc, _, i in scored if np.isfinite(sc) and sc <= scored[0][0] + 0.5]
+        if len(good) > 1:
+            # the line positions cannot choose among these (e.g. a direction): the likelihood does
+            pick = [good[j] for j in np.unique(np.linspace(0, len(good) - 1, min(len(good), 27)).astype(int))]
+            lik = []
+            for i in pick:
+                try:
+                    lik.append((-self.profile(effects, {**base_params, **pts[i]}, core=True)[0], i))
+                except (ParameterError, np.linalg.LinAlgError):
+                    pass
+            order = [i for _, i in sorted(lik)] + [i for i in good if i not in pick]
+        else:
+            order = [i for sc, _, i in scored if np.isfinite(sc)]
+        out = []
+        for i in order:
+            p = {**base_params, **pts[i]}
+            if all(any(abs(p[k] - q[k]) > (search[k][1] - search[k][0]) / 6 for k in search) for q in out):
+                out.append(p)
+            if len(out) >= limit:
+                break
+        return out or [dict(base_params)]
+
+    def fit(self, effects, names, fixed=None, limit=2) -> Fit:
+        """Maximise the profile likelihood over the parameters ``names`` with ``effects`` in the model
+        (``fixed``: values of earlier fits kept)."""
+        effects = tuple(effects)
+        fixed = dict(fixed or {})
+        if not names:
+            ll, nf = self.profile(effects, fixed)
+            return Fit(effects, fixed, ll, nf, 0)
+        bounds = [self.bounds(effects, n) for n in names]
+        v0 = self.values(effects, fixed).values
+        scale = np.array([_step(n, v0[n], b) for n, b in zip(names, bounds)])
+        searched = {k: v for e in resolve(effects) for k, v in e.search.items()}
+        if len(names) == 1 and not any(names[0] in e.fit_names() for e in resolve(effects)):
+            scale = np.array([0.7 * abs(v0[names[0]]) / 120])  # one step of the re-estimate grid
+        elif len(names) == 1 and names[0] in searched:
+            lo, hi = searched[names[0]]
+            scale = np.array([(hi - lo) / 120])
+        best = None
+        for start in self._starts(effects, names, fixed, limit):
+            x0 = np.array([start.get(n, v0[n]) for n in names])
+            warm = {"x": None}
+
+            def f(u):
+                x = x0 + u * scale
+                if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
+                    return 1e300
+                try:
+                    ll, nf = self.profile(effects, {**fixed, **dict(zip(names, x))}, core=True)
+                except (ParameterError, np.linalg.LinAlgError):
+                    return 1e300
+                warm["x"] = nf
+                return -ll
+
+            if len(names) == 1:  # a bracket of one grid step either side, Brent's method
+                f0 = f(np.zeros(1))
+                res = minimize_scalar(lambda u: f(np.atleast_1d(u)), bounds=(-1.0, 1.0), method="bounded",
+                                      options=dict(xatol=1e-4))
+                u, fun = (np.atleast_1d(res.x), res.fun) if res.fun < f0 else (np.zeros(1), f0)
+                if res.fun >= f0:
+                    f(u)  # leave the warm start at the chosen point
+            else:
+                res = minimize(f, np.zeros(len(names)), method="Nelder-Mead",
+                               options=dict(xatol=1e-3, fatol=0.05, maxfev=60 * len(names) + 20,
+                                            initial_simplex=_simplex(len(names))))
+                u, fun = res.x, res.fun
+            if warm["x"] is not None and (best is None or fun < best[0]):
+                best = (fun, dict(zip(names, x0 + u * scale)), warm["x"])
+        if best is None:
+            raise ParameterError(f"no valid model near the defaults of {', '.join(names)}")
+        params = {**fixed, **best[1]}
+        ll, nf = self.profile(effects, params, start=best[2])
+        return Fit(effects, params, ll, nf, len(names))
+
+    # -- scoring ------------------------------------------------------------------------------
+    def error(self, fit: Fit) -> float:
+        """The error of the module docstring (fast: closed form away from the lines)."""
+        md = self.modal(fit.effects, fit.parameters)
+        nb = len(self.spectra.freqs)
+        return self.whittle.deviance_sum(md, fit.nuisance) / (nb * expected_deviance(self.spectra.nu, len(self.channels)))
+
+    def evaluate(self, fit: Fit) -> "Comparison":
+        """Error, its breakdown, and the lines of the data against the modes of the fitted model."""
+        return _comparison(self, fit)
+
+
+def _step(name, value, bounds):
+    """A first step for the simplex: 1 % of a nominal value, 1e-3 of an effect parameter's range."""
+    lo, hi = bounds
+    if name in ("theta0", "eta0", "a_theta0", "a_eta0"):
+        return 0.01
+    if name.startswith("xtalk_"):
+        return 0.005
+    if name.startswith("lever_"):
+        return 1.0
+    if name.startswith("loss_"):
+        return 1e-3
+    if value != 0:
+        return 0.01 * abs(value) if lo > 0 else 0.05 * abs(value)
+    return 1e-3 * (hi - lo)
+
+
+def _simplex(n):
+    return np.vstack([np.zeros(n), np.eye(n)])
+
+
+@dataclass
+class Mismatch:
+    """One named way in which the model fails a line of the data."""
+
+    kind: str
+    frequency_hz: float
+    channels: list
+    detail: str
+
+    def as_dict(self):
+        return dict(kind=self.kind, frequency_hz=self.frequency_hz, channels=self.channels, detail=self.detail)
+
+
+@dataclass
+class Comparison:
+    """The model against a record.
+
+    Attributes
+    ----------
+    error : float
+        Normalised deviance (module docstring): ~1 when the model explains the record.
+    by_channel : dict
+        Per channel, per band (label -> error of that channel's auto-spectrum alone, same normalisation).
+    lines : list of Line
+        Lines of the data.
+    modes : list of dict
+        The fitted model's modes: frequency [Hz], channels where its predicted line stands out.
+    mismatches : list of Mismatch
+    fit : Fit
+    """
+
+    error: float
+    by_channel: dict
+    lines: list
+    modes: list
+    mismatches: list
+    fit: Fit
+    model_trace: np.ndarray = field(repr=False, default=None)
+
+    def unexplained(self) -> list[dict]:
+        """Lines the model does not explain: ``{"frequency_hz", "channels"}`` each."""
+        out = {}
+        for mm in self.mismatches:
+            if mm.kind in ("missing line", "missing channel", "frequency off", "too broad", "too narrow"):
+                key = round(mm.frequency_hz, 9)
+                entry = out.setdefault(key, {"frequency_hz": mm.frequency_hz, "channels": []})
+                entry["channels"] = sorted(set(entry["channels"]) | set(mm.channels),
+                                           key=lambda c: OUTPUTS.index(c))
+        return list(out.values())
+
+
+def model_spectra(problem: Problem, fit: Fit):
+    """The fitted model's expected Welch matrices at every bin of the record's spectra."""
+    md = problem.modal(fit.effects, fit.parameters)
+    s = problem.spectra
+    bins = np.arange(len(s.freqs)) + s.first_bin
+    ker = mode_kernels(md.poles, bins.astype(float), s.nperseg)
+    nf = fit.nuisance
+    return problem.whittle.expected(md, ker, nf.log_p, nf.log_s2, nf.log_noise, phase=nf.phase), md
+
+
+def _band_label(lo, hi):
+    return f"{lo:g}-{hi:g} Hz" if np.isfinite(hi) else f">{lo:g} Hz"
+
+
+def _comparison(problem: Problem, fit: Fit) -> Comparison:
+    s = problem.spectra
+    S, md = model_spectra(problem, fit)
+    nc = len(problem.channels)
+    d = deviance(S, s.P, s.nu)
+    error = float(np.mean(d) / expected_deviance(s.nu, nc))
+    diag_d = np.einsum("bii->bi", s.P).real
+    diag_m = np.einsum("bii->bi", S).real
+    ratio = diag_d / diag_m
+    dch = 2 * s.nu * (ratio - np.log(ratio) - 1.0) / expected_deviance(s.nu, 1)
+    by_channel = {}
+    for i, ch in enumerate(problem.channels):
+        by_channel[ch] = {}
+        for lo, hi in zip(BANDS_HZ[:-1], BANDS_HZ[1:]):
+            sel = (s.freqs >= lo) & (s.freqs < hi)
+            if sel.any():
+                by_channel[ch][_band_label(lo, hi)] = float(np.mean(dch[sel, i]))
+    mism = []
+    total_m = np.mean(diag_m / problem.floor, axis=1)
+    total_d = np.mean(diag_d / problem.floor, axis=1)
+    for ln in problem.lines:
+        k = ln.bin
+        near = np.abs(md.freqs_hz - ln.frequency_hz) / s.df
+        cont_m = local_continuum(diag_m, k)
+        contrast_m = diag_m[k] / np.maximum(cont_m, 1e-300)
+        if near.min() > 3.0:
+            mism.append(Mismatch("missing line", ln.frequency_hz, list(ln.channels),
+                                 f"no mode within 3 bins ({3 * s.df:.3g} Hz); nearest "
+                                 f"{md.freqs_hz[int(np.argmin(near))]:.6g} Hz"))
+            continue
+        level = diag_m[k] / diag_d[k]
+        lacking = [c for c, r in zip(problem.channels, level) if c in ln.channels and r < 0.1]
+        if lacking:
+            mism.append(Mismatch("missing channel", ln.frequency_hz, lacking,
+                                 "the data has the line in " + ", ".join(lacking)
+                                 + " where the model cannot put it (model/data power at the line "
+                                 + ", ".join(f"{level[problem.channels.index(c)]:.2g}" for c in lacking) + ")"))
+        extra = [c for c, r in zip(problem.channels, contrast_m) if c not in ln.channels and r > 10 * max(
+            ln.contrast[c], 1.0) and r > 10]
+        if extra:
+            mism.append(Mismatch("extra channel", ln.frequency_hz, extra,
+                                 "the model puts the line into " + ", ".join(extra) + " where the data has none"))
+        pos_m, w_m = peak_shape(total_m, k)
+        pos_d, w_d = peak_shape(total_d, k)
+        nsig = abs(pos_m - pos_d) * s.df / ln.sigma_hz
+        if nsig > 5.0:
+            mism.append(Mismatch("frequency off", ln.frequency_hz, list(ln.channels),
+                                 f"model line at {(pos_m + s.first_bin) * s.df:.7g} Hz, data at "
+                                 f"{ln.frequency_hz:.7g} Hz: {nsig:.1f} sigma"))
+        if w_d > 1.5 * w_m and w_d > 2.5:
+            mism.append(Mismatch("too broad", ln.frequency_hz, list(ln.channels),
+                                 f"data line {w_d * s.df:.3g} Hz wide (FWHM), model {w_m * s.df:.3g} Hz: "
+                                 "a width the model cannot make"))
+        elif w_m > 1.5 * w_d and w_m > 2.5:
+            mism.append(Mismatch("too narrow", ln.frequency_hz, list(ln.channels),
+                                 f"model line {w_m * s.df:.3g} Hz wide, data {w_d * s.df:.3g} Hz"))
+    modes = []
+    for f, c in zip(md.freqs_hz, md.vectors.T):
+        k = int(round(f / s.df)) - s.first_bin
+        if 0 <= k < len(s.freqs):
+            cont = local_continuum(diag_m, k)
+            chans = [ch for ch, r in zip(problem.channels, diag_m[k] / np.maximum(cont, 1e-300)) if r > 10]
+        else:
+            chans = []
+        modes.append({"frequency_hz": float(f), "channels": chans})
+    return Comparison(error, by_channel, problem.lines, modes, mism, fit, total_m)
+
+
+def compare(measurement, model="single", effects=(), overrides=None, fit_effects=True) -> Comparison:
+    """Fit the model with ``effects`` (their parameters and the nuisance) to ``measurement`` and
+    score it (see :class:`Comparison`)."""
+    pb = Problem(measurement, model, overrides)
+    names = tuple(n for e in resolve(effects) for n in e.fit_names()) if fit_effects else ()
+    return pb.evaluate(pb.fit(effects, names))

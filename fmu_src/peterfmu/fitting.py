@@ -1,0 +1,109 @@
+"""Fit with uncertainties (issue #5, ``peterfmu fit``): estimates, standard errors, correlations.
+
+The standard errors are the inverse curvature of the profile log-likelihood (nuisance parameters
+maximised out) at its maximum, by central differences with steps of about one standard error
+(the observed Fisher information of the Whittle likelihood, :mod:`peterfmu.likelihood`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .compare import Problem, candidate
+from .effects import resolve
+from .parameters import ParameterError
+
+
+@dataclass
+class FitResult:
+    """Fitted parameters of one model on one record.
+
+    Attributes
+    ----------
+    values, errors : dict
+        Estimate and 1-sigma standard error per parameter [its unit].
+    correlation : ndarray, shape (k, k)
+        Correlation matrix in the order of ``names``.
+    names : tuple of str
+    loglike, error : float
+        Maximised log-likelihood and the error (:mod:`peterfmu.compare`).
+    effects : tuple of str
+    """
+
+    values: dict
+    errors: dict
+    correlation: np.ndarray
+    names: tuple
+    loglike: float
+    error: float
+    effects: tuple
+
+    def as_json(self) -> dict:
+        return {"effects": list(self.effects), "error": self.error, "loglike": self.loglike,
+                "parameters": {n: {"value": self.values[n], "sigma": self.errors[n]} for n in self.names},
+                "correlation": {"names": list(self.names), "matrix": self.correlation.tolist()}}
+
+
+def curvature(f, x0, h0, max_rounds: int = 2):
+    """Hessian of f at x0 by central differences, the steps refined to ~1 sigma of -f's curvature."""
+    x0 = np.asarray(x0, float)
+    h = np.asarray(h0, float).copy()
+    k = len(x0)
+    f0 = f(x0)
+    for _ in range(max_rounds):
+        H = np.zeros((k, k))
+        for i in range(k):
+            e = np.zeros(k)
+            e[i] = h[i]
+            H[i, i] = (f(x0 + e) - 2 * f0 + f(x0 - e)) / h[i] ** 2
+        new_h = np.where(np.diag(H) > 0, 1.0 / np.sqrt(np.abs(np.diag(H))), h * 10)
+        if np.all(np.abs(np.log(new_h / h)) < np.log(3.0)):
+            break
+        h = new_h
+    for i in range(k):
+        for j in range(i + 1, k):
+            ei, ej = np.zeros(k), np.zeros(k)
+            ei[i], ej[j] = h[i], h[j]
+            H[i, j] = H[j, i] = (f(x0 + ei + ej) - f(x0 + ei - ej) - f(x0 - ei + ej) + f(x0 - ei - ej)) / (
+                4 * h[i] * h[j])
+    return H
+
+
+def fit(measurement, effects=(), params=(), model="single", overrides=None, problem=None) -> FitResult:
+    """Fit the effects' parameters (and the re-estimated ``params``) to ``measurement``.
+
+    Parameters
+    ----------
+    effects : sequence of str
+        Effects in the model; their fit parameters are estimated.
+    params : sequence of str
+        Table parameters re-estimated as well (e.g. ``kappa_t``).
+    """
+    effects = tuple(effects)
+    pb = problem or Problem(measurement, model, overrides)
+    names = tuple(dict.fromkeys([n for e in resolve(effects) for n in e.fit_names()] + list(params)))
+    for n in params:
+        candidate(n, model)  # a named parameter must be one the diagnosis can re-estimate
+    if not names:
+        raise ParameterError("nothing to fit: allowed --effect NAME (an effect with parameters) or --param NAME")
+    best = pb.fit(effects, names)
+    x0 = np.array([best.parameters[n] for n in names])
+    from .compare import _step
+    h0 = np.array([0.1 * _step(n, v, pb.bounds(effects, n)) for n, v in zip(names, x0)])
+
+    def negll(x):
+        try:
+            return -pb.profile(effects, {**best.parameters, **dict(zip(names, x))}, start=best.nuisance)[0]
+        except (ParameterError, np.linalg.LinAlgError):
+            return np.inf
+
+    H = curvature(negll, x0, h0)
+    try:
+        cov = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        cov = np.full_like(H, np.inf)
+    sig = np.sqrt(np.abs(np.diag(cov)))
+    corr = cov / np.outer(sig, sig)
+    return FitResult({n: float(v) for n, v in zip(names, x0)}, {n: float(s) for n, s in zip(names, sig)},
+                     corr, names, best.loglike, pb.evaluate(best).error, effects)

@@ -1,0 +1,111 @@
+"""The finite-record line shapes and the Whittle likelihood that compare/diagnose rest on."""
+import numpy as np
+import pytest
+
+from peterfmu.likelihood import Whittle, active_bins, deviance, expected_deviance, modal
+from peterfmu.model import OUTPUTS, assemble
+from peterfmu.spectral import cross_spectra, mode_kernels
+from peterfmu.synth import as_measurement, synthesize
+
+
+def _brute(mu, b, L):
+    """Direct double sums of the module docstring of peterfmu.spectral (O(L^2))."""
+    w = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(L) / L)
+    z = mu * np.exp(-2j * np.pi * b / L)
+    ring = abs(np.sum(w * z ** np.arange(L))) ** 2
+    driven = 0.0
+    for i in range(L - 1):
+        j = np.arange(i + 1, L)
+        driven += abs(np.sum(w[j] * mu ** (j - 1 - i) * np.exp(-2j * np.pi * b * j / L))) ** 2
+    return ring, driven
+
+
+@pytest.mark.parametrize("mu", [np.exp(0.7j), 0.97 * np.exp(0.3j), np.exp(-0.001 + 0.2j)])
+def test_closed_form_line_shapes_equal_the_direct_sums(mu):
+    """Ringdown |D|^2 and driven R of peterfmu.spectral are the closed forms of the windowed sums
+    (undamped, damped and lightly damped poles, on and off the line); tolerance 1e-9 relative."""
+    L, bins = 64, np.array([3.0, 7.3, 10.0, 20.0, 31.9])
+    k = mode_kernels(mu, bins, L)
+    for n, b in enumerate(bins):
+        ring, driven = _brute(mu, b, L)
+        assert k.ringdown[n, 0] == pytest.approx(ring, rel=1e-9)
+        assert k.driven[n, 0] == pytest.approx(driven, rel=1e-9)
+
+
+def test_expected_periodogram_of_a_noise_driven_oscillator_matches_monte_carlo():
+    """An undamped oscillator driven by a real white force (non-circular innovations) started at
+    rest: the averaged Hann periodogram of 300 realizations equals driven + image + 2 Re(kappa cross)
+    within 12 % (Monte-Carlo scatter ~6 %) at a line 3.4 bins from 0 Hz, where the coherent
+    mode-mirror term matters most."""
+    L, f0 = 1024, 3.44
+    mu = np.exp(2j * np.pi * f0 / L)
+    kappa = np.exp(0.7j)
+    rng = np.random.default_rng(0)
+    w = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(L) / L)
+    powers = mu ** np.arange(L)
+    acc = np.zeros(L // 2 + 1)
+    runs = 300
+    for _ in range(runs):
+        e = rng.standard_normal(L) * np.exp(0.35j)  # E[e^2] = kappa E|e|^2
+        a = np.concatenate([[0], np.cumsum(e[:-1] / powers[1:])]) * powers  # a_j = sum_{i<j} mu^(j-1-i) e_i
+        acc += np.abs(np.fft.rfft(w * 2 * a.real)) ** 2
+    acc /= runs
+    b = np.arange(3, 13)
+    k = mode_kernels(mu, b, L)
+    model = (k.driven + k.driven_image + 2 * np.real(kappa * k.cross))[:, 0]
+    assert np.allclose(acc[b], model, rtol=0.12)
+
+
+@pytest.fixture(scope="module")
+def record():
+    start = dict(theta_start=2e-5, eta_start=3e-5, phi_start=1e-4, delta_start=1e-7)
+    return synthesize("single", start, (), duration=7200, fs=25, seed=3,
+                      force_asd=(1e-10,) * 3 + (1e-14,) * 3)
+
+
+def test_true_model_explains_its_own_record_to_the_noise(record):
+    """Data made by the ideal model: with its nuisance fitted, the error (normalised deviance) is ~1
+    (0.85 to 1.15: the Welch overlap makes the Wishart normalisation approximate, pure noise gives 0.96)
+    and the white sensor noise comes back within 5 % (synth: 1e-9 m, 1e-8 rad per sqrt(Hz))."""
+    s = cross_spectra(record.outputs, 25.0, OUTPUTS)
+    md = modal(assemble("single"), s, list(range(6)))
+    w = Whittle(s, active_bins(s, md.freqs_hz))
+    nf = w.fit_nuisance(md)
+    full = Whittle(s, np.ones(len(s.freqs), bool))
+    S = full.expected(md, full.kernels(md), nf.log_p, nf.log_s2, nf.log_noise, phase=nf.phase)
+    err = deviance(S, s.P, s.nu).mean() / expected_deviance(s.nu, 6)
+    assert 0.85 < err < 1.15
+    asd = np.sqrt(np.exp(nf.log_noise) * 2 / 25.0) * s.scale
+    assert np.allclose(asd, [1e-9] * 3 + [1e-8] * 3, rtol=0.05)
+
+
+def test_nuisance_gradient_is_the_derivative_of_the_likelihood(record):
+    """The analytic gradient of the Whittle log-likelihood in the log nuisance parameters (powers,
+    excitations, sensor noise, coherent phases) equals central differences to 1e-3 relative
+    (or 1e-2 absolute, the finite-difference round-off of a likelihood of ~1e6)."""
+    s = cross_spectra(record.outputs, 25.0, OUTPUTS)
+    md = modal(assemble("single"), s, list(range(6)))
+    w = Whittle(s, active_bins(s, md.freqs_hz))
+    nf = w.fit_nuisance(md)
+    ker = w.kernels(md)
+    x = [nf.log_p + 0.1, nf.log_s2 - 0.2, nf.log_noise + 0.05]
+    ph = nf.phase + 0.3
+    _, g = w.loglike(md, ker, *x, grad=True, phase=ph)
+    flat = np.concatenate([*x, ph.ravel()])
+    nm, nc = 4, 6
+
+    def f(v):
+        return w.loglike(md, ker, v[:nm], v[nm:2 * nm], v[2 * nm:2 * nm + nc], phase=v[2 * nm + nc:].reshape(2, nm))
+
+    for i in range(len(flat)):
+        e = np.zeros(len(flat))
+        e[i] = 1e-3
+        num = (f(flat + e) - f(flat - e)) / 2e-3
+        assert num == pytest.approx(g[i], rel=1e-3, abs=1e-2)
+
+
+def test_synthetic_record_as_measurement_keeps_only_the_channels_asked(record):
+    """A missing channel (PETER lost theta) is simply absent from the measurement."""
+    m = as_measurement(record, channels=("x", "y", "z", "eta", "phi"))
+    assert tuple(m.channels) == ("x", "y", "z", "eta", "phi")
+    assert m.fs == pytest.approx(25.0)
