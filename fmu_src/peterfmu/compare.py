@@ -265,10 +265,13 @@ class Problem:
                 if res.fun >= f0:
                     f(u)  # leave the warm start at the chosen point
             else:
-                res = minimize(f, np.zeros(len(names)), method="Nelder-Mead",
-                               options=dict(xatol=1e-3, fatol=0.05, maxfev=60 * len(names) + 20,
-                                            initial_simplex=_simplex(len(names))))
-                u, fun = res.x, res.fun
+                u = np.zeros(len(names))
+                for size in (1.0, 0.2):  # a restart with a fresh, smaller simplex: NM stalls in valleys
+                    res = minimize(f, u, method="Nelder-Mead",
+                                   options=dict(xatol=1e-3, fatol=0.05, maxfev=60 * len(names) + 20,
+                                                initial_simplex=u + size * _simplex(len(names))))
+                    u, fun = res.x, res.fun
+                f(u)  # leave the warm start at the chosen point
             if warm["x"] is not None and (best is None or fun < best[0]):
                 best = (fun, dict(zip(names, x0 + u * scale)), warm["x"])
         if best is None:

@@ -166,13 +166,13 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
     """
     say = progress or (lambda s: None)
     workers = default_workers() if workers is None else workers
+    cands = [candidate(n, model) for n in names] if names else candidates(model)  # bad names fail first
     pb = Problem(measurement, model, overrides)
     conv = "paper_eq1" if pb.values(()).values["paper_eq1"] else "consistent"
     base_fit = pb.fit((), ())
     base_cmp = pb.evaluate(base_fit)
     baseline = Step("baseline", base_cmp.error, {}, base_fit.loglike)
     say(f"baseline: error {baseline.error:.4g}")
-    cands = [candidate(n, model) for n in names] if names else candidates(model)
     singles = []
     jobs = [(c.effects, c.fit, None) for c in cands]
     for c, (fit, err, secs) in zip(cands, _map_fits(pb, jobs, workers)):
@@ -199,6 +199,13 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
             trials = [(c, _no_worse(fit, current, c))
                       for (c, _, _), (fit, _, _) in zip(remaining, _map_fits(pb, jobs, workers, score=False))]
         c, fit = max(trials, key=lambda t: t[1].loglike)
+        # the nuisance problem has local optima: before a likelihood ratio, give the reference model
+        # the winner's nuisance as a start too (otherwise an effect at its defaults could "win")
+        ll, nf = pb.profile(current.effects, current.parameters, start=fit.nuisance)
+        if ll > current.loglike:
+            current = Fit(current.effects, current.parameters, ll, nf, current.n_fitted)
+            if step == 0:
+                baseline.loglike = ll
         lr = 2 * (fit.loglike - current.loglike)
         thr = threshold(len(c.fit), len(remaining))
         say(f"step {step + 1}: best {c.name}, LR {lr:.4g} (threshold {thr:.3g})")

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .compare import Problem, candidate
+from .compare import Fit, Problem, candidate
 from .effects import resolve
 from .parameters import ParameterError
 
@@ -98,6 +98,19 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, prob
         except (ParameterError, np.linalg.LinAlgError):
             return np.inf
 
+    # polish on the full likelihood, warm-started from the search's optimum (smooth there; the
+    # search ran on the line cores with cold nuisance starts)
+    from scipy.optimize import minimize
+    scale = h0 * 10
+    u = np.zeros(len(names))
+    for size in (1.0, 0.1):
+        res = minimize(lambda v: negll(x0 + v * scale), u, method="Nelder-Mead",
+                       options=dict(xatol=1e-4, fatol=0.01, maxfev=80 * len(names) + 40,
+                                    initial_simplex=u + size * np.vstack([np.zeros(len(names)), np.eye(len(names))])))
+        u = res.x
+    x0 = x0 + u * scale
+    best = Fit(best.effects, {**best.parameters, **dict(zip(names, x0))}, -res.fun,
+               pb.profile(effects, {**best.parameters, **dict(zip(names, x0))}, start=best.nuisance)[1], len(names))
     H = curvature(negll, x0, h0)
     try:
         cov = np.linalg.inv(H)

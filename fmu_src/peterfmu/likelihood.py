@@ -216,12 +216,18 @@ class Whittle:
             if noise is None:
                 x = self._fit(m, ker, x, tol, fixed_noise=True)
         else:
-            # a warm start from another model: a mode whose power sits at the floor there has no
-            # gradient to leave it (d/dlog p ~ p), so no mode starts far below its own estimate
-            x = NuisanceFit(0.0, np.maximum(start.log_p, ip - 3.0), np.maximum(start.log_s2, ip - 17.0),
+            x = NuisanceFit(0.0, start.log_p, start.log_s2,
                             start.log_noise if noise is None else np.asarray(noise), start.phase)
         try:
-            return self._fit(m, ker, x, tol, fixed_noise=noise is not None)
+            fit = self._fit(m, ker, x, tol, fixed_noise=noise is not None)
+            if start is not None and np.any(start.log_p < ip - 3.0):
+                # a mode whose power sat at the floor in the start has no gradient to leave it
+                # (d/dlog p ~ p): try again with no mode far below its own estimate, keep the better
+                x = NuisanceFit(0.0, np.maximum(start.log_p, ip - 3.0), np.maximum(start.log_s2, ip - 17.0),
+                                x.log_noise, start.phase)
+                other = self._fit(m, ker, x, tol, fixed_noise=noise is not None)
+                fit = other if other.loglike > fit.loglike else fit
+            return fit
         except np.linalg.LinAlgError:
             if start is None:
                 raise
@@ -254,9 +260,15 @@ class Whittle:
                 g = np.r_[g[:2 * nm], g[2 * nm + nc:]]
             return -ll / ref, -g / ref
 
-        top = max(float(np.max(v0[:2 * nm])), 0.0) + 30.0
-        bounds = ([(LOG_FLOOR, top)] * (2 * nm) + ([] if fixed_noise else [(-80.0, 80.0)] * nc)
-                  + [(-50.0, 50.0)] * (2 * nm))
+        # no mode may carry more than 100 times the record's largest bin: beyond that S spans more than
+        # double precision against the sensor noise and round-off, not data, would drive the fit
+        big = np.log(100.0 * np.max(np.einsum("bii->b", self.P).real))
+        top_p = big - np.log(np.maximum(ker.ringdown.max(axis=0), 1e-300))
+        top_s = big - np.log(np.maximum(ker.driven.max(axis=0), 1e-300))
+        v0[:nm] = np.minimum(v0[:nm], top_p)
+        v0[nm:2 * nm] = np.minimum(v0[nm:2 * nm], top_s)
+        bounds = ([(LOG_FLOOR, t) for t in top_p] + [(LOG_FLOOR, t) for t in top_s]
+                  + ([] if fixed_noise else [(-80.0, 80.0)] * nc) + [(-50.0, 50.0)] * (2 * nm))
         res = minimize(f, v0, jac=True, method="L-BFGS-B", bounds=bounds,
                        options=dict(maxiter=1000, ftol=tol, gtol=1e-9))
         lp, ls, ln, ph = unpack(res.x)

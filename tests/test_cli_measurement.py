@@ -1,0 +1,69 @@
+"""The measurement commands from the shell: synth, compare, diagnose, fit (issue #5 items 2, 4, 6, 7)."""
+import json
+import math
+
+import pytest
+
+from peterfmu.cli import main
+
+SYNTH = ["--duration", "7200", "--fs", "2", "--seed", "7", "--set", "theta_start=3e-5", "--set", "eta_start=-2e-5",
+         "--set", "phi_start=2e-4", "--set", "theta_dot_start=4e-5",
+         "--force-asd", "3e-11", "3e-11", "1e-12", "1e-14", "1e-14", "1e-14"]
+
+
+@pytest.fixture(scope="module")
+def doublet_csv(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "doublet.csv"
+    assert main(["synth", str(out), "--effect", "swing_anisotropy", "--set", "aniso_eps=0.05",
+                 "--set", f"aniso_alpha={math.radians(-13)}", *SYNTH]) == 0
+    return out
+
+
+def test_synth_writes_the_csv_contract(doublet_csv):
+    """Header time + the six observables, 14400 rows (2 h at 2 Hz)."""
+    lines = doublet_csv.read_text().splitlines()
+    assert lines[0] == "time,x,y,z,theta,eta,phi"
+    assert len(lines) == 1 + 14400
+
+
+def test_compare_json_shows_the_ideal_model_missing_the_upper_line(doublet_csv, capsys):
+    """compare --json: one object; the ideal model has no mode at the 0.585 Hz line, named as such."""
+    assert main(["compare", str(doublet_csv), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["error"] > 2.0
+    kinds = {(m["kind"], round(m["frequency_hz"], 3)) for m in out["mismatches"]}
+    assert ("missing line", 0.585) in kinds
+
+
+def test_diagnose_json_schema_and_selection(doublet_csv, capsys, tmp_path):
+    """diagnose --json prints exactly one JSON object with the documented keys; the hidden effect is
+    selected first and the report is written."""
+    assert main(["diagnose", str(doublet_csv), "--json", "--quiet", "--candidate", "swing_anisotropy",
+                 "--candidate", "kappa_t", "--report", str(tmp_path / "rep")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert {"baseline_error", "candidates", "selected", "unexplained"} <= set(out)
+    assert out["selected"][0]["name"] == "swing_anisotropy"
+    assert set(out["selected"][0]) == {"name", "error", "parameters"}
+    assert out["selected"][0]["error"] < 0.5 * out["baseline_error"]
+    assert (tmp_path / "rep" / "report.md").is_file() and (tmp_path / "rep" / "error.png").is_file()
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["compare", "nope.csv"], r"measurement file 'nope.csv' does not exist"),
+    (["compare", "{data}", "--effect", "wobble"], r"effect 'wobble' is unknown: allowed .*swing_anisotropy"),
+    (["diagnose", "{data}", "--candidate", "wobble"], r"candidate 'wobble' is unknown for the single model"),
+    (["synth", "x.csv", "--effect", "swing_anisotropy", "--set", "aniso_eps=2"],
+     r"parameter aniso_eps = 2.0 \[1\] is out of range: allowed \[0, 0.5\]"),
+    (["synth", "x.csv", "--fs", "0"], r"--fs 0.0: allowed a positive number"),
+    (["fit", "{data}"], r"nothing to fit"),
+])
+def test_bad_input_is_one_line_naming_the_thing(argv, match, doublet_csv, capsys):
+    """A user mistake: exit 2 and one line on stderr naming the thing, its value and what is allowed."""
+    argv = [a.replace("{data}", str(doublet_csv)) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1
+    with pytest.raises(AssertionError):  # no traceback text
+        assert "Traceback" in err
+    import re
+    assert re.search(match, err), err

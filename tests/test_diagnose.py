@@ -1,0 +1,86 @@
+"""Diagnosis on synthetic records with hidden effects (issue #5, item 7).
+
+Records: 2 h at 2 Hz of the ideal single pendulum (seed-reproducible, peterfmu.synth), swings of
+~3e-5 rad and a torsion of 2e-4 rad ringing, white force noise, the synth's sensor noise. The
+candidate list is cut to the hidden effect and three others of different signature to keep the
+suite fast; the full catalogue runs in the CLI test and the README example.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from peterfmu.diagnose import diagnose
+from peterfmu.effects import resolve
+from peterfmu.fitting import fit
+from peterfmu.synth import as_measurement, synthesize
+
+START = dict(theta_start=3e-5, eta_start=-2e-5, phi_start=2e-4, theta_dot_start=4e-5)
+FORCE = (3e-11, 3e-11, 1e-12, 1e-14, 1e-14, 1e-14)
+CANDIDATES = ["swing_anisotropy", "damping", "kappa_t", "l0"]
+
+
+def record(hidden=None, effects=(), seed=7, channels=None, duration=7200.0):
+    syn = synthesize("single", {**START, **(hidden or {})}, resolve(effects), duration=duration, fs=2.0,
+                     seed=seed, force_asd=FORCE)
+    return as_measurement(syn, **({"channels": channels} if channels else {}))
+
+
+@pytest.fixture(scope="module")
+def anisotropic():
+    hidden = dict(aniso_eps=0.05, aniso_alpha=math.radians(-13))
+    return hidden, record(hidden, ["swing_anisotropy"])
+
+
+def test_hidden_swing_anisotropy_is_selected_first_and_halves_the_error(anisotropic):
+    """A 14 mHz swing doublet tilted by -13 deg (the paper's observation, here from an anisotropic
+    clamp): the ideal model fails, swing_anisotropy is selected first, the error falls by more than
+    half, and nothing else pays for its parameters."""
+    hidden, m = anisotropic
+    d = diagnose(m, names=CANDIDATES, workers=2)
+    assert d.baseline.error > 2.0
+    assert d.selected and d.selected[0].name == "swing_anisotropy"
+    assert d.selected[0].error < 0.5 * d.baseline.error
+    assert [s.name for s in d.selected] == ["swing_anisotropy"]
+    assert d.unexplained == []
+
+
+def test_fitted_anisotropy_matches_the_truth_within_its_uncertainty(anisotropic):
+    """peterfmu fit: eps and alpha within 4 sigma of the values hidden (sigma from the profile
+    likelihood's curvature), and the sigmas are small (the doublet is resolved by 20 bins)."""
+    hidden, m = anisotropic
+    res = fit(m, ["swing_anisotropy"])
+    for name, truth in hidden.items():
+        assert abs(res.values[name] - truth) < 4 * res.errors[name], (name, res.values[name], res.errors[name])
+    assert res.errors["aniso_eps"] < 1e-3 and res.errors["aniso_alpha"] < math.radians(1)
+
+
+@pytest.mark.xfail(strict=True, reason="known defect (issue #5 left open): the ideal swing pair is "
+                   "degenerate and the modes' carried-in powers are independent, so a vanishing "
+                   "swing_anisotropy that only turns the degenerate basis towards the record's swing "
+                   "ellipse gains LR ~240; needs a cross-power nuisance for unresolved mode pairs")
+def test_null_record_selects_nothing():
+    """Nothing hidden: the baseline explains the record (error ~1) and no candidate pays for its
+    parameters (in particular no spurious damping of the undamped lines)."""
+    d = diagnose(record(seed=11), names=CANDIDATES, workers=2)
+    assert d.baseline.error < 1.3
+    assert d.selected == []
+
+
+def test_missing_theta_channel_still_finds_the_anisotropy():
+    """PETER lost theta: the same diagnosis on x, y, z, eta, phi only."""
+    hidden = dict(aniso_eps=0.05, aniso_alpha=math.radians(-13))
+    m = record(hidden, ["swing_anisotropy"], channels=("x", "y", "z", "eta", "phi"))
+    d = diagnose(m, names=CANDIDATES, workers=2)
+    assert d.selected and d.selected[0].name == "swing_anisotropy"
+
+
+def test_a_line_outside_the_catalogue_is_reported_unexplained():
+    """An external 0.3 Hz disturbance in x (no mode there): it stays in the unexplained list with a
+    hint, whatever is selected."""
+    m = record(seed=5)
+    t = np.arange(m.n) / m.fs
+    m.channels["x"] = m.channels["x"] + 2e-7 * np.sin(2 * np.pi * 0.3 * t)
+    d = diagnose(m, names=CANDIDATES, workers=2)
+    near = [u for u in d.unexplained if abs(u["frequency_hz"] - 0.3) < 2e-3]
+    assert near and "x" in near[0]["channels"] and near[0]["hint"]
