@@ -67,3 +67,12 @@ def test_bad_input_is_one_line_naming_the_thing(argv, match, doublet_csv, capsys
         assert "Traceback" in err
     import re
     assert re.search(match, err), err
+
+
+def test_user_effect_file_goes_through_the_same_api(doublet_csv, capsys):
+    """validation/examples/electrostatic_spring.py: loaded by --effect-file, its parameter fitted by
+    compare (none is hidden: it stays within 2e-10 N m/rad of 0, 3 % of kappa_t) and listed."""
+    assert main(["compare", str(doublet_csv), "--json", "--effect-file",
+                 "validation/examples/electrostatic_spring.py", "--effect", "electrostatic_spring"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert abs(out["parameters"]["k_es"]) < 2e-10
