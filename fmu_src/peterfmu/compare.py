@@ -13,14 +13,14 @@ the same record (same bins, same normalisation). Model selection uses the likeli
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
 from .effects import CATALOGUE, resolve
 from .likelihood import Whittle, active_bins, deviance, expected_deviance, modal, noise_floor
-from .lines import Line, find_lines, local_continuum, peak_shape
+from .lines import find_lines, local_continuum, peak_shape
 from .model import OUTPUTS, assemble
 from .parameters import ParameterError, Values, table
 from .spectral import cross_spectra, mode_kernels
@@ -281,12 +281,6 @@ class Problem:
         return Fit(effects, params, ll, nf, len(names))
 
     # -- scoring ------------------------------------------------------------------------------
-    def error(self, fit: Fit) -> float:
-        """The error of the module docstring (fast: closed form away from the lines)."""
-        md = self.modal(fit.effects, fit.parameters)
-        nb = len(self.spectra.freqs)
-        return self.whittle.deviance_sum(md, fit.nuisance) / (nb * expected_deviance(self.spectra.nu, len(self.channels)))
-
     def evaluate(self, fit: Fit) -> "Comparison":
         """Error, its breakdown, and the lines of the data against the modes of the fitted model."""
         return _comparison(self, fit)
@@ -349,7 +343,6 @@ class Comparison:
     modes: list
     mismatches: list
     fit: Fit
-    model_trace: np.ndarray = field(repr=False, default=None)
 
     def unexplained(self) -> list[dict]:
         """Lines the model does not explain: ``{"frequency_hz", "channels"}`` each."""
@@ -442,7 +435,7 @@ def _comparison(problem: Problem, fit: Fit) -> Comparison:
         else:
             chans = []
         modes.append({"frequency_hz": float(f), "channels": chans})
-    return Comparison(error, by_channel, problem.lines, modes, mism, fit, total_m)
+    return Comparison(error, by_channel, problem.lines, modes, mism, fit)
 
 
 def compare(measurement, model="single", effects=(), overrides=None, fit_effects=True) -> Comparison:

@@ -11,11 +11,9 @@
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
 from scipy.stats import chi2
 
 from .compare import Comparison, Fit, Problem, candidate, candidates

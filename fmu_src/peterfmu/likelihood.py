@@ -113,19 +113,7 @@ class Whittle:
         rest = spectra.P[~self.active]
         self.n_rest = len(rest)
         self.rest_diag = np.einsum("bii->i", rest).real if len(rest) else np.zeros(len(spectra.channels))
-        self.rest_logdet = float(np.sum(np.linalg.slogdet(rest)[1])) if len(rest) else 0.0
         self.wp = spectra.window_power
-
-    def deviance_sum(self, m: Modal, nf: "NuisanceFit") -> float:
-        """Sum of the per-bin deviance over all bins: the active ones with the model's lines, the
-        rest (sensor noise only there) in closed form."""
-        S = self.expected(m, self.kernels(m), nf.log_p, nf.log_s2, nf.log_noise, phase=nf.phase)
-        active = float(np.sum(deviance(S, self.P, self.s.nu)))
-        noise = np.exp(nf.log_noise) * self.wp
-        nc = len(noise)
-        rest = 2.0 * self.s.nu * (np.sum(self.rest_diag / noise) - self.rest_logdet
-                                  + self.n_rest * (np.sum(np.log(noise)) - nc))
-        return active + rest
 
     def kernels(self, m: Modal):
         """Line-shape kernels of each mode at the active bins."""
