@@ -225,14 +225,12 @@ def _progress(args):
 def cmd_compare(args) -> int:
     """The model (with --effect ...) fitted to a record and compared with it."""
     from .compare import Problem
-    from .effects import resolve
 
     _load_effect_files(args)
     effects = tuple(args.effect or ())
     overrides = _overrides(args, effects)
     pb = Problem(_measurement(args), args.model, overrides)
-    names = tuple(n for e in resolve(effects) for n in e.fit_names())
-    cmp = pb.evaluate(pb.fit(effects, names))
+    cmp = pb.compare(effects)
     if args.report:
         from .report import write_compare_report
         path = write_compare_report(pb, cmp, args.report)

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
 from .effects import CATALOGUE, resolve
-from .likelihood import Whittle, active_bins, deviance, expected_deviance, modal, noise_floor
+from .likelihood import Whittle, active_bins, deviance, expected_deviance, modal
 from .lines import find_lines, local_continuum, peak_shape
 from .model import OUTPUTS, assemble
 from .parameters import ParameterError, Values, table
@@ -122,10 +122,10 @@ class Problem:
         self.spectra = cross_spectra(measurement.array(), measurement.fs, self.channels,
                                      segments=measurement.segments, nperseg=nperseg)
         self.lines = find_lines(self.spectra)
-        self.floor = noise_floor(self.spectra)
         base = self.modal(())
         self.active = active_bins(self.spectra, base.freqs_hz)
         self.whittle = Whittle(self.spectra, self.active)
+        self.floor = self.whittle.floor
         # the searches run on the line cores only, with the sensor noise held
         core = np.zeros(len(self.spectra.freqs), bool)
         for f in [ln.frequency_hz for ln in self.lines] + list(base.freqs_hz):
@@ -265,12 +265,8 @@ class Problem:
                 if res.fun >= f0:
                     f(u)  # leave the warm start at the chosen point
             else:
-                u = np.zeros(len(names))
-                for size in (1.0, 0.2):  # a restart with a fresh, smaller simplex: NM stalls in valleys
-                    res = minimize(f, u, method="Nelder-Mead",
-                                   options=dict(xatol=1e-3, fatol=0.05, maxfev=60 * len(names) + 20,
-                                                initial_simplex=u + size * _simplex(len(names))))
-                    u, fun = res.x, res.fun
+                u, fun = nelder_mead(f, len(names), (1.0, 0.2), xatol=1e-3, fatol=0.05,
+                                     maxfev=60 * len(names) + 20)
                 f(u)  # leave the warm start at the chosen point
             if warm["x"] is not None and (best is None or fun < best[0]):
                 best = (fun, dict(zip(names, x0 + u * scale)), warm["x"])
@@ -281,6 +277,11 @@ class Problem:
         return Fit(effects, params, ll, nf, len(names))
 
     # -- scoring ------------------------------------------------------------------------------
+    def compare(self, effects=()) -> "Comparison":
+        """The model with ``effects`` fitted (their parameters and the nuisance) and scored."""
+        effects = tuple(effects)
+        return self.evaluate(self.fit(effects, tuple(n for e in resolve(effects) for n in e.fit_names())))
+
     def evaluate(self, fit: Fit) -> "Comparison":
         """Error, its breakdown, and the lines of the data against the modes of the fitted model."""
         return _comparison(self, fit)
@@ -302,8 +303,24 @@ def _step(name, value, bounds):
     return 1e-3 * (hi - lo)
 
 
-def _simplex(n):
-    return np.vstack([np.zeros(n), np.eye(n)])
+def nelder_mead(f, n, sizes, xatol, fatol, maxfev):
+    """Minimise f over R^n from 0 by Nelder-Mead, restarted with a fresh simplex of each size in
+    ``sizes`` (NM stalls in long valleys; a restart from where it stopped gets it moving again).
+
+    Returns
+    -------
+    u : ndarray
+        The minimiser.
+    fun : float
+        f(u).
+    """
+    u, fun = np.zeros(n), None
+    for size in sizes:
+        res = minimize(f, u, method="Nelder-Mead",
+                       options=dict(xatol=xatol, fatol=fatol, maxfev=maxfev,
+                                    initial_simplex=u + size * np.vstack([np.zeros(n), np.eye(n)])))
+        u, fun = res.x, res.fun
+    return u, fun
 
 
 @dataclass
@@ -438,9 +455,7 @@ def _comparison(problem: Problem, fit: Fit) -> Comparison:
     return Comparison(error, by_channel, problem.lines, modes, mism, fit)
 
 
-def compare(measurement, model="single", effects=(), overrides=None, fit_effects=True) -> Comparison:
+def compare(measurement, model="single", effects=(), overrides=None) -> Comparison:
     """Fit the model with ``effects`` (their parameters and the nuisance) to ``measurement`` and
     score it (see :class:`Comparison`)."""
-    pb = Problem(measurement, model, overrides)
-    names = tuple(n for e in resolve(effects) for n in e.fit_names()) if fit_effects else ()
-    return pb.evaluate(pb.fit(effects, names))
+    return Problem(measurement, model, overrides).compare(effects)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .compare import Fit, Problem, candidate
+from .compare import Fit, Problem, _step, candidate, nelder_mead
 from .effects import resolve
 from .parameters import ParameterError
 
@@ -89,7 +89,6 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, prob
         raise ParameterError("nothing to fit: allowed --effect NAME (an effect with parameters) or --param NAME")
     best = pb.fit(effects, names)
     x0 = np.array([best.parameters[n] for n in names])
-    from .compare import _step
     h0 = np.array([0.1 * _step(n, v, pb.bounds(effects, n)) for n, v in zip(names, x0)])
 
     def negll(x):
@@ -100,16 +99,11 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, prob
 
     # polish on the full likelihood, warm-started from the search's optimum (smooth there; the
     # search ran on the line cores with cold nuisance starts)
-    from scipy.optimize import minimize
     scale = h0 * 10
-    u = np.zeros(len(names))
-    for size in (1.0, 0.1):
-        res = minimize(lambda v: negll(x0 + v * scale), u, method="Nelder-Mead",
-                       options=dict(xatol=1e-4, fatol=0.01, maxfev=80 * len(names) + 40,
-                                    initial_simplex=u + size * np.vstack([np.zeros(len(names)), np.eye(len(names))])))
-        u = res.x
+    u, fun = nelder_mead(lambda v: negll(x0 + v * scale), len(names), (1.0, 0.1), xatol=1e-4, fatol=0.01,
+                         maxfev=80 * len(names) + 40)
     x0 = x0 + u * scale
-    best = Fit(best.effects, {**best.parameters, **dict(zip(names, x0))}, -res.fun,
+    best = Fit(best.effects, {**best.parameters, **dict(zip(names, x0))}, -fun,
                pb.profile(effects, {**best.parameters, **dict(zip(names, x0))}, start=best.nuisance)[1], len(names))
     H = curvature(negll, x0, h0)
     try:

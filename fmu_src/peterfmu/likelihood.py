@@ -114,6 +114,8 @@ class Whittle:
         self.n_rest = len(rest)
         self.rest_diag = np.einsum("bii->i", rest).real if len(rest) else np.zeros(len(spectra.channels))
         self.wp = spectra.window_power
+        self.floor = noise_floor(spectra)  # for the cold starts (once, not per fit: a quantile over all bins)
+        self.trace = np.einsum("bii->b", self.P).real
 
     def kernels(self, m: Modal):
         """Line-shape kernels of each mode at the active bins."""
@@ -183,9 +185,9 @@ class Whittle:
 
     def initial(self, m: Modal, ker):
         """Starting nuisance: noise from the quiet bins, each mode's power from its tallest bin."""
-        noise = noise_floor(self.s) / self.wp
+        noise = self.floor / self.wp
         r1 = ker.ringdown
-        excess = np.clip(np.einsum("bii->b", self.P).real - np.sum(noise) * self.wp, 0.0, None)
+        excess = np.clip(self.trace - np.sum(noise) * self.wp, 0.0, None)
         p = np.max(excess[:, None] / np.maximum(r1, 1e-300) * (r1 > 0.1 * r1.max(axis=0)), axis=0)
         p = np.maximum(p, np.exp(LOG_FLOOR))
         s2 = p * 1e-6
@@ -250,7 +252,7 @@ class Whittle:
 
         # no mode may carry more than 100 times the record's largest bin: beyond that S spans more than
         # double precision against the sensor noise and round-off, not data, would drive the fit
-        big = np.log(100.0 * np.max(np.einsum("bii->b", self.P).real))
+        big = np.log(100.0 * np.max(self.trace))
         top_p = big - np.log(np.maximum(ker.ringdown.max(axis=0), 1e-300))
         top_s = big - np.log(np.maximum(ker.driven.max(axis=0), 1e-300))
         v0[:nm] = np.minimum(v0[:nm], top_p)
