@@ -1,12 +1,11 @@
 """DoublePendulum.fmu driven by fmpy only: the lines and channel statements in simulated spectra."""
 import math
-import re
 
 import numpy as np
 import pytest
-from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
+from fmu_helpers import logged_error, refused_at_initialization
 from peterfmu.analysis import fit_sinusoids
 from peterfmu.fmusim import LogCollector, run_fmu, slave
 from peterfmu.model import OUTPUTS, assemble
@@ -79,14 +78,8 @@ def test_two_instances_and_bad_parameters(fmu):
     for name, value, match in (("a_m", -1.0, r"parameter a_m = -1.0 \[kg\] is out of range"),
                                ("a_I33", 1.0, r"a_I33 = 1.0 .*exceeds the sum"),
                                ("a_kappa_t", math.nan, r"parameter a_kappa_t = nan is not finite")):
-        s, vr = slave(fmu, f"bad_{name}", log)
-        s.setupExperiment(startTime=0.0)
-        s.enterInitializationMode()
-        s.setReal([vr[name]], [value])
-        with pytest.raises(FMICallException, match=r"status 3 \(error\)"):
-            s.exitInitializationMode()
-        s.freeInstance()
-        assert any(i == f"bad_{name}" and st == 3 and re.search(match, m) for i, st, m in log.messages)
+        refused_at_initialization(fmu, f"bad_{name}", name, value, log).freeInstance()
+        assert logged_error(log, f"bad_{name}", match)
 
 
 def test_double_fmu_output_does_not_depend_on_the_communication_step(fmu):

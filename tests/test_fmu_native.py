@@ -1,6 +1,5 @@
 """Native FMI 2.0 co-simulation FMUs (issue #8, in progress): no Python in the FMU at run time."""
 import math
-import re
 
 import numpy as np
 import pytest
@@ -8,6 +7,7 @@ from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
 from conftest import PAPER_ANGLES
+from fmu_helpers import logged_error, refused_at_initialization
 from peterfmu.fmusim import LogCollector, run_fmu, slave
 from peterfmu.model import OUTPUTS
 from peterfmu.native import bench_native, build_native, build_native3
@@ -92,16 +92,11 @@ def test_native_bad_input_is_an_fmi2error_naming_it(native_dir):
                                ("I33", 1e-3, r"parameter I33 = 0.001 \[kg.m2\] exceeds the sum"),
                                ("theta0", 0.5, r"parameter theta0 = 0.5 \[rad\] is out of range"),
                                ("kappa_t", math.nan, r"parameter kappa_t = nan is not finite")):
-        s, vr = slave(fmu, f"nbad_{name}", log)
-        s.setupExperiment(startTime=0.0)
-        s.enterInitializationMode()
-        s.setReal([vr[name]], [value])
-        with pytest.raises(FMICallException, match=r"status 3 \(error\)"):
-            s.exitInitializationMode()
+        s = refused_at_initialization(fmu, f"nbad_{name}", name, value, log)
         with pytest.raises(FMICallException, match=r"status 3 \(error\)"):
             s.doStep(0.0, 0.04)                               # not initialized
         s.freeInstance()
-        assert any(i == f"nbad_{name}" and st == 3 and re.search(match, m) for i, st, m in log.messages), name
+        assert logged_error(log, f"nbad_{name}", match), name
     s, vr = slave(fmu, "nbad_steps", log)
     s.setupExperiment(startTime=0.0); s.enterInitializationMode(); s.exitInitializationMode()
     with pytest.raises(FMICallException, match="status 3"):
