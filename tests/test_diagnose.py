@@ -55,13 +55,11 @@ def test_fitted_anisotropy_matches_the_truth_within_its_uncertainty(anisotropic)
     assert res.errors["aniso_eps"] < 1e-3 and res.errors["aniso_alpha"] < math.radians(1)
 
 
-@pytest.mark.xfail(strict=True, reason="known defect (issue #5 left open): the ideal swing pair is "
-                   "degenerate and the modes' carried-in powers are independent, so a vanishing "
-                   "swing_anisotropy that only turns the degenerate basis towards the record's swing "
-                   "ellipse gains LR ~240; needs a cross-power nuisance for unresolved mode pairs")
 def test_null_record_selects_nothing():
     """Nothing hidden: the baseline explains the record (error ~1) and no candidate pays for its
-    parameters (in particular no spurious damping of the undamped lines)."""
+    parameters (in particular no spurious damping of the undamped lines, and no zero-size
+    anisotropy that only turns the degenerate swing pair's basis: the unresolved pair's carried-in
+    amplitudes are correlated, :class:`peterfmu.likelihood.NuisanceFit`)."""
     d = diagnose(record(seed=11), names=CANDIDATES, workers=2)
     assert d.baseline.error < 1.3
     assert d.selected == []

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from peterfmu.likelihood import Whittle, active_bins, deviance, expected_deviance, modal
+from peterfmu.likelihood import NuisanceFit, Whittle, active_bins, deviance, expected_deviance, modal
 from peterfmu.model import OUTPUTS, assemble
 from peterfmu.spectral import cross_spectra, mode_kernels
 from peterfmu.synth import as_measurement, synthesize
@@ -72,7 +72,7 @@ def test_true_model_explains_its_own_record_to_the_noise(record):
     w = Whittle(s, active_bins(s, md.freqs_hz))
     nf = w.fit_nuisance(md)
     full = Whittle(s, np.ones(len(s.freqs), bool))
-    S = full.expected(md, full.kernels(md), nf.log_p, nf.log_s2, nf.log_noise, phase=nf.phase)
+    S = full.expected(md, full.kernels(md), nf)
     err = deviance(S, s.P, s.nu).mean() / expected_deviance(s.nu, 6)
     assert 0.85 < err < 1.15
     asd = np.sqrt(np.exp(nf.log_noise) * 2 / 25.0) * s.scale
@@ -81,27 +81,29 @@ def test_true_model_explains_its_own_record_to_the_noise(record):
 
 def test_nuisance_gradient_is_the_derivative_of_the_likelihood(record):
     """The analytic gradient of the Whittle log-likelihood in the log nuisance parameters (powers,
-    excitations, sensor noise, coherent phases) equals central differences to 1e-3 relative
-    (or 1e-2 absolute, the finite-difference round-off of a likelihood of ~1e6)."""
+    excitations, sensor noise, coherent phases, the carried-in correlation of the degenerate swing
+    pair) equals central differences to 1e-3 relative, or 1e-6 of the largest component: the
+    round-off of a likelihood whose S spans 11 decades (the ringing lines over the sensor noise)."""
     s = cross_spectra(record.outputs, 25.0, OUTPUTS)
     md = modal(assemble("single"), s, list(range(6)))
     w = Whittle(s, active_bins(s, md.freqs_hz))
+    assert w.pairs(md).shape == (2, 1)  # the ideal swing pair is degenerate
     nf = w.fit_nuisance(md)
     ker = w.kernels(md)
-    x = [nf.log_p + 0.1, nf.log_s2 - 0.2, nf.log_noise + 0.05]
-    ph = nf.phase + 0.3
-    _, g = w.loglike(md, ker, *x, grad=True, phase=ph)
-    flat = np.concatenate([*x, ph.ravel()])
-    nm, nc = 4, 6
+    nf = NuisanceFit(0.0, nf.log_p + 0.1, nf.log_s2 - 0.2, nf.log_noise + 0.05, nf.phase + 0.3,
+                     np.array([[0.8], [-0.5]]))  # |rho| 0.69: S well conditioned
+    _, g = w.loglike(md, ker, nf, grad=True)
+    flat = nf.vector()
 
     def f(v):
-        return w.loglike(md, ker, v[:nm], v[nm:2 * nm], v[2 * nm:2 * nm + nc], phase=v[2 * nm + nc:].reshape(2, nm))
+        return w.loglike(md, ker, nf.with_vector(v))
 
+    floor = 1e-6 * np.max(np.abs(g))
     for i in range(len(flat)):
         e = np.zeros(len(flat))
         e[i] = 1e-3
         num = (f(flat + e) - f(flat - e)) / 2e-3
-        assert num == pytest.approx(g[i], rel=1e-3, abs=1e-2)
+        assert num == pytest.approx(g[i], rel=1e-3, abs=max(floor, 1e-2)), i
 
 
 def test_synthetic_record_as_measurement_keeps_only_the_channels_asked(record):

@@ -133,7 +133,7 @@ class Problem:
             core[max(k - CORE_HALO, 0):max(k + CORE_HALO + 1, 0)] = True
         self.core = Whittle(self.spectra, core)
         self.noise = np.log(self.floor / self.spectra.window_power)
-        nf = self.whittle.fit_nuisance(base, start=self.core.fit_nuisance(base, noise=self.noise, tol=1e-8))
+        nf = self.whittle.fit_nuisance(base, start=self.core.fit_nuisance(base, noise=self.noise, tol=1e-2))
         self._start = nf
         self.noise = nf.log_noise
 
@@ -153,11 +153,11 @@ class Problem:
         cores with the sensor noise held, for searches)."""
         md = self.modal(effects, params)
         if core:  # cold starts: the nuisance has local optima, a warm start would make the search path-dependent
-            nf = self.core.fit_nuisance(md, start=None, noise=self.noise, tol=1e-8)
+            nf = self.core.fit_nuisance(md, start=None, noise=self.noise, tol=1e-2)
         else:
             # the full fit from this model's own line-core fit: the full nuisance problem has local
             # optima a cold start falls into
-            start = start if start is not None else self.core.fit_nuisance(md, noise=self.noise, tol=1e-8)
+            start = start if start is not None else self.core.fit_nuisance(md, noise=self.noise, tol=1e-2)
             nf = self.whittle.fit_nuisance(md, start=start)
         return nf.loglike, nf
 
@@ -276,6 +276,30 @@ class Problem:
         ll, nf = self.profile(effects, params, start=best[2])
         return Fit(effects, params, ll, nf, len(names))
 
+    def polish(self, fit: Fit, names) -> Fit:
+        """``fit`` with the parameters ``names`` refined on the full likelihood, warm-started from
+        its nuisance (the searches run on the line cores with cold nuisance starts; the full
+        likelihood is smooth near their optimum). Never worse than ``fit``."""
+        names = tuple(names)
+        if not names:
+            return fit
+        x0 = np.array([fit.parameters[n] for n in names])
+        scale = np.array([_step(n, v, self.bounds(fit.effects, n)) for n, v in zip(names, x0)])
+
+        def negll(u):
+            try:
+                return -self.profile(fit.effects, {**fit.parameters, **dict(zip(names, x0 + u * scale))},
+                                     start=fit.nuisance)[0]
+            except (ParameterError, np.linalg.LinAlgError):
+                return np.inf
+
+        u, fun = nelder_mead(negll, len(names), (1.0, 0.1), xatol=1e-4, fatol=0.01, maxfev=80 * len(names) + 40)
+        if not -fun > fit.loglike:
+            return fit
+        params = {**fit.parameters, **dict(zip(names, x0 + u * scale))}
+        ll, nf = self.profile(fit.effects, params, start=fit.nuisance)
+        return Fit(fit.effects, params, ll, nf, fit.n_fitted)
+
     # -- scoring ------------------------------------------------------------------------------
     def compare(self, effects=()) -> "Comparison":
         """The model with ``effects`` fitted (their parameters and the nuisance) and scored."""
@@ -379,8 +403,7 @@ def model_spectra(problem: Problem, fit: Fit):
     s = problem.spectra
     bins = np.arange(len(s.freqs)) + s.first_bin
     ker = mode_kernels(md.poles, bins.astype(float), s.nperseg)
-    nf = fit.nuisance
-    return problem.whittle.expected(md, ker, nf.log_p, nf.log_s2, nf.log_noise, phase=nf.phase), md
+    return problem.whittle.expected(md, ker, fit.nuisance), md
 
 
 def _band_label(lo, hi):

@@ -209,12 +209,9 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         say(f"step {step + 1}: best {c.name}, LR {lr:.4g} (threshold {thr:.3g})")
         if not lr > thr:
             break
-        if chosen:  # polish all selected parameters together
-            names_all = tuple(dict.fromkeys(n for cc in chosen + [c] for n in cc.fit))
-            fixed = {k: v for k, v in fit.parameters.items() if k not in names_all}
-            polished = pb.fit(fit.effects, names_all, fixed={**fixed, **fit.parameters}, limit=1)
-            if polished.loglike > fit.loglike:
-                fit = polished
+        # polish all selected parameters together on the full likelihood: the next step's likelihood
+        # ratio must not be paid by an effect making up for this one's search error
+        fit = pb.polish(fit, tuple(dict.fromkeys(n for cc in chosen + [c] for n in cc.fit)))
         cmp = pb.evaluate(fit)
         chosen.append(c)
         note = ""

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .compare import Fit, Problem, _step, candidate, nelder_mead
+from .compare import Problem, _step, candidate
 from .effects import resolve
 from .parameters import ParameterError
 
@@ -87,7 +87,7 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, prob
         candidate(n, model)  # a named parameter must be one the diagnosis can re-estimate
     if not names:
         raise ParameterError("nothing to fit: allowed --effect NAME (an effect with parameters) or --param NAME")
-    best = pb.fit(effects, names)
+    best = pb.polish(pb.fit(effects, names), names)
     x0 = np.array([best.parameters[n] for n in names])
     h0 = np.array([0.1 * _step(n, v, pb.bounds(effects, n)) for n, v in zip(names, x0)])
 
@@ -97,14 +97,6 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, prob
         except (ParameterError, np.linalg.LinAlgError):
             return np.inf
 
-    # polish on the full likelihood, warm-started from the search's optimum (smooth there; the
-    # search ran on the line cores with cold nuisance starts)
-    scale = h0 * 10
-    u, fun = nelder_mead(lambda v: negll(x0 + v * scale), len(names), (1.0, 0.1), xatol=1e-4, fatol=0.01,
-                         maxfev=80 * len(names) + 40)
-    x0 = x0 + u * scale
-    best = Fit(best.effects, {**best.parameters, **dict(zip(names, x0))}, -fun,
-               pb.profile(effects, {**best.parameters, **dict(zip(names, x0))}, start=best.nuisance)[1], len(names))
     H = curvature(negll, x0, h0)
     try:
         cov = np.linalg.inv(H)

@@ -27,6 +27,7 @@ from .spectral import Spectra, mode_kernels
 
 BIN_CORRELATION = 1.0 + 2.0 * (4.0 / 9.0 + 1.0 / 36.0)
 """Variance inflation of sums over neighbouring Hann bins (see the module docstring)."""
+TRACE = False
 LOG_FLOOR = -60.0
 """Lowest log power of a mode's nuisance (a mode with no line in the data goes there)."""
 
@@ -69,6 +70,11 @@ def modal(lin, spectra: Spectra, channel_index) -> Modal:
     return Modal(lam.imag / (2 * np.pi), np.exp(lam / spectra.fs), c, kappa)
 
 
+PAIR_BINS = 4.0
+"""Modes closer than this many bins of the segment DFT are one unresolved group: their carried-in
+amplitudes get a free complex correlation (see :class:`NuisanceFit`)."""
+
+
 @dataclass
 class NuisanceFit:
     """Fitted nuisance parameters and the likelihood they reach.
@@ -83,6 +89,15 @@ class NuisanceFit:
         Natural logs of the sensor noise variance per sample (scaled units).
     phase : ndarray, shape (2, m)
         (u, v) of each mode's coherent carried-in part, mean a_0^2 = p (u + i v) / sqrt(1 + u^2 + v^2).
+    pair : ndarray, shape (2, npairs)
+        (Re, Im) of w for each unresolved mode pair (i < j, :meth:`Whittle.pairs`): the carried-in
+        amplitudes are a_i = xi_i and a_j = xi_j + w xi_i with independent xi of powers p_i, p_j
+        (a Cholesky factor of their covariance): p_i is the power the pair shares, p_j what mode j
+        carries on its own (E[a_i conj(a_j)] = conj(w) p_i, E|a_j|^2 = |w|^2 p_i + p_j). A coherent
+        swing (rank one in any basis) is then reachable exactly, p_j -> 0. Without it a degenerate
+        pair (the ideal swing) could only hold independent powers along whatever basis the model's
+        eigenvectors happen to have, and an effect that only turns that basis towards the record's
+        swing ellipse would "explain" the record.
     """
 
     loglike: float
@@ -90,6 +105,22 @@ class NuisanceFit:
     log_s2: np.ndarray
     log_noise: np.ndarray
     phase: np.ndarray
+    pair: np.ndarray = None
+
+    def __post_init__(self):
+        if self.pair is None:
+            self.pair = np.zeros((2, 0))
+
+    def vector(self) -> np.ndarray:
+        """The parameters in the order of :meth:`Whittle.loglike`'s gradient."""
+        return np.concatenate([self.log_p, self.log_s2, self.log_noise, self.phase.ravel(), self.pair.ravel()])
+
+    def with_vector(self, x, loglike=0.0) -> "NuisanceFit":
+        """The inverse of :meth:`vector` (the shapes taken from this fit)."""
+        nm, nc, npair = len(self.log_p), len(self.log_noise), self.pair.shape[1]
+        k = 2 * nm + nc
+        return NuisanceFit(loglike, x[:nm], x[nm:2 * nm], x[2 * nm:k], x[k:k + 2 * nm].reshape(2, nm),
+                           x[k + 2 * nm:k + 2 * nm + 2 * npair].reshape(2, npair))
 
 
 class Whittle:
@@ -121,6 +152,19 @@ class Whittle:
         """Line-shape kernels of each mode at the active bins."""
         return mode_kernels(m.poles, self.bins, self.s.nperseg)
 
+    def pairs(self, m: Modal) -> np.ndarray:
+        """Index pairs (2, npairs) of modes closer than :data:`PAIR_BINS` bins."""
+        f = m.freqs_hz
+        i, j = np.triu_indices(len(f), 1)
+        close = np.abs(f[i] - f[j]) < PAIR_BINS * self.s.df
+        return np.array([i[close], j[close]], dtype=int).reshape(2, -1)
+
+    def zero(self, m: Modal, log_p, log_s2, log_noise) -> NuisanceFit:
+        """A nuisance with no coherent parts and no pair correlation."""
+        nm = len(m.poles)
+        return NuisanceFit(0.0, np.asarray(log_p, float), np.asarray(log_s2, float),
+                           np.asarray(log_noise, float), np.zeros((2, nm)), np.zeros((2, self.pairs(m).shape[1])))
+
     @staticmethod
     def _outer(m: Modal):
         """Flattened channel patterns (m, nc*nc): c c^H, conj(c) c^T and c c^T of each mode."""
@@ -129,59 +173,121 @@ class Whittle:
                 np.einsum("mi,mj->mij", c.conj(), c).reshape(len(c), -1),
                 np.einsum("mi,mj->mij", c, c).reshape(len(c), -1))
 
-    def expected(self, m: Modal, ker, log_p, log_s2, log_noise, outer=None, phase=None):
-        """Expected Welch matrices S_b at the bins of ``ker``: per mode, carried-in power and
-        excitation through the line shapes, into the channels by the mode's readout vector c
-        (c c^H for the mode, its conjugate for the mirror pole, c c^T for their coherent part),
-        plus white sensor noise."""
+    def expected(self, m: Modal, ker, nf: NuisanceFit, outer=None):
+        """Expected Welch matrices S_b at the bins of ``ker`` under the nuisance ``nf``: per mode,
+        carried-in power and excitation through the line shapes, into the channels by the mode's
+        readout vector c (c c^H for the mode, its conjugate for the mirror pole, c c^T for their
+        coherent part), the carried-in cross power of unresolved pairs (c_i c_j^H), plus white
+        sensor noise."""
         o1, o2, o3 = outer or self._outer(m)
-        p, s2 = np.exp(log_p), np.exp(log_s2)
-        e1 = ker.ringdown * p + ker.driven * s2
-        e2 = ker.ringdown_image * p + ker.driven_image * s2
-        x = ker.cross * (m.kappa * s2)
-        if phase is not None:  # mean a_0^2 of the carried-in oscillation: r = p (u + i v) / sqrt(1 + u^2 + v^2)
-            x = x + ker.ringdown_cross * _coherent(p, phase)[0]
+        p, s2 = np.exp(nf.log_p), np.exp(nf.log_s2)
+        members, U, Ui = self._latent(m, ker, nf)
+        solo = np.ones(len(p))
+        solo[members] = 0.0  # the carried-in power of paired modes enters through their latent vectors
+        e1 = ker.ringdown * (p * solo) + ker.driven * s2
+        e2 = ker.ringdown_image * (p * solo) + ker.driven_image * s2
+        # mean a_0^2 of the carried-in oscillation: r = p (u + i v) / sqrt(1 + u^2 + v^2)
+        x = ker.cross * (m.kappa * s2) + ker.ringdown_cross * _coherent(p, nf.phase)[0]
         nc = m.vectors.shape[0]
         X = (x @ o3).reshape(-1, nc, nc)
         S = (e1 @ o1 + e2 @ o2).reshape(-1, nc, nc) + X + X.conj().transpose(0, 2, 1)
+        if len(members):
+            pm = p[members]
+            S += np.einsum("bim,bjm,m->bij", U, U.conj(), pm) + np.einsum("bim,bjm,m->bij", Ui, Ui.conj(), pm)
         idx = np.arange(nc)
-        S[:, idx, idx] += np.exp(log_noise) * self.wp
+        S[:, idx, idx] += np.exp(nf.log_noise) * self.wp
         return S
 
-    def loglike(self, m: Modal, ker, log_p, log_s2, log_noise, grad=False, outer=None, phase=None):
-        """Log-likelihood (and its gradient in the log nuisance parameters, then ``phase``)."""
+    def _latent(self, m: Modal, ker, nf: NuisanceFit):
+        """The modes in unresolved pairs and their latent vectors (nb, nc, k), for the mode and its
+        mirror pole: u_i = D_i c_i + sum_j w_ij D_j c_j (see :class:`NuisanceFit`)."""
+        lo, hi = self.pairs(m)
+        members = np.unique(np.r_[lo, hi]).astype(int)
+        if not len(members):
+            return members, None, None
+        Dc = ker.amplitude[:, None, :] * m.vectors[None, :, :]
+        Di = ker.amplitude_image[:, None, :] * m.vectors.conj()[None, :, :]
+        U, Ui = Dc.copy(), Di.copy()
+        w = nf.pair[0] + 1j * nf.pair[1]
+        for k, (i, j) in enumerate(zip(lo, hi)):
+            U[:, :, i] += w[k] * Dc[:, :, j]
+            Ui[:, :, i] += np.conj(w[k]) * Di[:, :, j]
+        return members, U[:, :, members], Ui[:, :, members]
+
+    def loglike(self, m: Modal, ker, nf: NuisanceFit, grad=False, outer=None, fisher=False):
+        """Log-likelihood; with ``grad`` also its gradient in ``nf.vector()`` (the log powers, log
+        noise, phase, pair); with ``fisher`` also the Fisher information in the same parameters,
+        F_kl = (nu / c) sum_b Re tr(S^-1 dS_k S^-1 dS_l) (plus the noise-only bins' share)."""
         outer = outer or self._outer(m)
-        S = self.expected(m, ker, log_p, log_s2, log_noise, outer, phase)
+        S = self.expected(m, ker, nf, outer)
         L = np.linalg.cholesky(S)
         logdet = 2.0 * np.sum(np.log(np.abs(np.einsum("bii->bi", L))), axis=1)
         Sinv = np.linalg.inv(S)
         quad = np.sum(Sinv * self.P.transpose(0, 2, 1), axis=(1, 2)).real
-        noise = np.exp(log_noise) * self.wp
+        noise = np.exp(nf.log_noise) * self.wp
         ll = -self.weight * (np.sum(logdet + quad)
                              + self.n_rest * np.sum(np.log(noise)) + np.sum(self.rest_diag / noise))
-        if not grad:
+        if not (grad or fisher):
             return ll
         nb, nc = S.shape[0], S.shape[1]
-        G = (Sinv - Sinv @ self.P @ Sinv).reshape(nb, -1)  # d(logdet + tr(S^-1 P)) / dS
-        o1, o2, o3 = outer
-        g1 = (G @ o1.conj().T).real
-        g2 = (G @ o2.conj().T).real
-        gx = G @ o3.conj().T.conj()
-        p, s2 = np.exp(log_p), np.exp(log_s2)
-        dp = -self.weight * p * np.sum(g1 * ker.ringdown + g2 * ker.ringdown_image, axis=0)
-        ds2 = -self.weight * s2 * np.sum(g1 * ker.driven + g2 * ker.driven_image
-                                         + 2.0 * np.real(ker.cross * m.kappa * gx), axis=0)
-        diagG = G[:, ::nc + 1].real.sum(axis=0)
-        dn = -self.weight * noise * (diagG + self.n_rest / noise - self.rest_diag / noise ** 2)
-        if phase is None:
-            return ll, np.concatenate([dp, ds2, dn])
-        r, dr_du, dr_dv = _coherent(p, phase)
-        h = np.sum(ker.ringdown_cross * gx, axis=0)  # d/dr of the sum: tr(G (r w c c^T + h.c.)) -> 2 Re(w gx) dr
-        dre, dim = -self.weight * 2.0 * h.real, self.weight * 2.0 * h.imag
-        dp = dp + dre * r.real + dim * r.imag
-        du = dre * dr_du.real + dim * dr_du.imag
-        dv = dre * dr_dv.real + dim * dr_dv.imag
-        return ll, np.concatenate([dp, ds2, dn, du, dv])
+        dS = self.derivatives(m, ker, nf, outer)
+        G = Sinv - Sinv @ self.P @ Sinv  # d(logdet + tr(S^-1 P)) / dS: d = tr(G dS)
+        g = -self.weight * np.einsum("bij,kbji->k", G, dS).real
+        nm = len(m.poles)
+        k_noise = slice(2 * nm, 2 * nm + nc)
+        g[k_noise] -= self.weight * (self.n_rest - self.rest_diag / noise)
+        if not fisher:
+            return ll, g
+        J = Sinv[None] @ dS
+        Jf = J.reshape(len(J), -1)
+        F = self.weight * (Jf @ J.transpose(0, 1, 3, 2).reshape(len(J), -1).T).real
+        F[k_noise, k_noise] += self.weight * self.n_rest * np.eye(nc)
+        return ll, g, F
+
+    def derivatives(self, m: Modal, ker, nf: NuisanceFit, outer=None):
+        """dS_b / dx_k for x = ``nf.vector()`` (shape (npar, nb, nc, nc)): what each nuisance
+        parameter adds to the expected matrices (:meth:`expected`, term by term)."""
+        o1, o2, o3 = outer or self._outer(m)
+        nm, nc = len(m.poles), m.vectors.shape[0]
+        nb = ker.ringdown.shape[0]
+        C1, C2, C3 = (o.reshape(nm, nc, nc) for o in (o1, o2, o3))
+        p, s2 = np.exp(nf.log_p), np.exp(nf.log_s2)
+        members, U, Ui = self._latent(m, ker, nf)
+        solo = np.ones(nm)
+        solo[members] = 0.0
+        r, dr_du, dr_dv = _coherent(p, nf.phase)
+
+        def herm(X):
+            return X + np.conj(np.swapaxes(X, -1, -2))
+
+        def pattern(k, C):  # k (nb, nm), C (nm, nc, nc) -> (nm, nb, nc, nc)
+            return k.T[:, :, None, None] * C[:, None]
+
+        dp = (p * solo)[:, None, None, None] * (pattern(ker.ringdown, C1) + pattern(ker.ringdown_image, C2))
+        dp = dp + herm(pattern(ker.ringdown_cross * r, C3))
+        if len(members):
+            lat = (np.einsum("bim,bjm->mbij", U, U.conj()) + np.einsum("bim,bjm->mbij", Ui, Ui.conj()))
+            dp[members] += p[members][:, None, None, None] * lat
+        ds = s2[:, None, None, None] * (pattern(ker.driven, C1) + pattern(ker.driven_image, C2))
+        ds = ds + herm(pattern(ker.cross * (m.kappa * s2), C3))
+        dn = np.zeros((nc, nb, nc, nc))
+        dn[np.arange(nc), :, np.arange(nc), np.arange(nc)] = (np.exp(nf.log_noise) * self.wp)[:, None]
+        du = herm(pattern(ker.ringdown_cross * dr_du, C3))
+        dv = herm(pattern(ker.ringdown_cross * dr_dv, C3))
+        lo, hi = self.pairs(m)
+        dw = np.zeros((2, len(lo), nb, nc, nc), dtype=complex)
+        if len(lo):
+            col = {int(mm): q for q, mm in enumerate(members)}
+            for k, (i, j) in enumerate(zip(lo, hi)):
+                q = col[int(i)]
+                Dc = ker.amplitude[:, :, None][:, j] * m.vectors[:, j][None, :]
+                Di = ker.amplitude_image[:, :, None][:, j] * m.vectors[:, j].conj()[None, :]
+                # S gains p_i (u u^H + u' u'^H), u = ... + w D_j c_j, u' = ... + conj(w) D'_j conj(c_j)
+                a = np.einsum("bi,bj->bij", Dc, U[:, :, q].conj())
+                ai = np.einsum("bi,bj->bij", Di, Ui[:, :, q].conj())
+                dw[0, k] = p[i] * herm(a + ai)
+                dw[1, k] = p[i] * herm(1j * a - 1j * ai)
+        return np.concatenate([dp, ds, dn, du, dv, dw.reshape(-1, nb, nc, nc)])
 
     def initial(self, m: Modal, ker):
         """Starting nuisance: noise from the quiet bins, each mode's power from its tallest bin."""
@@ -193,28 +299,28 @@ class Whittle:
         s2 = p * 1e-6
         return np.log(p), np.log(s2), np.log(noise)
 
-    def fit_nuisance(self, m: Modal, start=None, tol: float = 1e-10, noise=None) -> NuisanceFit:
+    def fit_nuisance(self, m: Modal, start=None, tol: float = 1e-3, noise=None) -> NuisanceFit:
         """Maximise the likelihood over the nuisance parameters (L-BFGS-B in their logs); with
         ``noise`` (log sensor noise) given, over the modes' parameters only. ``start``: a
         :class:`NuisanceFit` (of this or a similar model) or None."""
         ker = self.kernels(m)
-        nm = len(m.poles)
         ip, _, inoise = self.initial(m, ker)
+        npair = self.pairs(m).shape[1]
         if start is None:  # cold: the modes against the quiet-bin noise first, then everything
-            x = NuisanceFit(0.0, ip, ip - 14.0, inoise if noise is None else np.asarray(noise),
-                            np.zeros((2, nm)))
+            x = self.zero(m, ip, ip - 14.0, inoise if noise is None else noise)
             if noise is None:
                 x = self._fit(m, ker, x, tol, fixed_noise=True)
         else:
+            pair = start.pair if start.pair.shape[1] == npair else np.zeros((2, npair))
             x = NuisanceFit(0.0, start.log_p, start.log_s2,
-                            start.log_noise if noise is None else np.asarray(noise), start.phase)
+                            start.log_noise if noise is None else np.asarray(noise), start.phase, pair)
         try:
             fit = self._fit(m, ker, x, tol, fixed_noise=noise is not None)
             if start is not None and np.any(start.log_p < ip - 3.0):
                 # a mode whose power sat at the floor in the start has no gradient to leave it
                 # (d/dlog p ~ p): try again with no mode far below its own estimate, keep the better
                 x = NuisanceFit(0.0, np.maximum(start.log_p, ip - 3.0), np.maximum(start.log_s2, ip - 17.0),
-                                x.log_noise, start.phase)
+                                x.log_noise, x.phase, x.pair)
                 other = self._fit(m, ker, x, tol, fixed_noise=noise is not None)
                 fit = other if other.loglike > fit.loglike else fit
             return fit
@@ -224,45 +330,63 @@ class Whittle:
             return self.fit_nuisance(m, None, tol, noise)  # the warm start did not suit this model
 
     def _fit(self, m, ker, x0: "NuisanceFit", tol, fixed_noise):
-        nm = len(m.poles)
-        nc = len(x0.log_noise)
+        """Fisher scoring with Levenberg-Marquardt damping in the log parameters, within bounds.
+
+        A quasi-Newton method on the raw gradient stalls here: a component far below the data (a
+        mode's excitation at 1e-13 of its line) has a gradient ~ its size in log space, so it sits
+        on a plateau, and the Hessian spans ten decades between the line cores and the skirts.
+        The Fisher step g / F scales with 1 / size and walks off such plateaus."""
+        nm, nc = len(m.poles), len(x0.log_noise)
         outer = self._outer(m)
-        noise = x0.log_noise
-
-        def unpack(x):
-            lp, ls = x[:nm], x[nm:2 * nm]
-            ln = noise if fixed_noise else x[2 * nm:2 * nm + nc]
-            ph = x[-2 * nm:].reshape(2, nm)
-            return lp, ls, ln, ph
-
-        parts = [x0.log_p, x0.log_s2] + ([] if fixed_noise else [x0.log_noise]) + [x0.phase.ravel()]
-        v0 = np.concatenate(parts)
-        v0[:2 * nm] = np.clip(v0[:2 * nm], LOG_FLOOR, 60.0)
-        ref = abs(self.loglike(m, ker, *unpack(v0)[:3], outer=outer, phase=unpack(v0)[3])) + 1.0
-
-        def f(x):
-            lp, ls, ln, ph = unpack(x)
-            try:
-                ll, g = self.loglike(m, ker, lp, ls, ln, grad=True, outer=outer, phase=ph)
-            except np.linalg.LinAlgError:  # a trial step so extreme that S lost definiteness by round-off
-                return 1e30, np.zeros_like(x)
-            if fixed_noise:
-                g = np.r_[g[:2 * nm], g[2 * nm + nc:]]
-            return -ll / ref, -g / ref
-
+        free = np.ones(len(x0.vector()), bool)
+        if fixed_noise:
+            free[2 * nm:2 * nm + nc] = False
+        x = x0.vector()
         # no mode may carry more than 100 times the record's largest bin: beyond that S spans more than
         # double precision against the sensor noise and round-off, not data, would drive the fit
         big = np.log(100.0 * np.max(self.trace))
         top_p = big - np.log(np.maximum(ker.ringdown.max(axis=0), 1e-300))
         top_s = big - np.log(np.maximum(ker.driven.max(axis=0), 1e-300))
-        v0[:nm] = np.minimum(v0[:nm], top_p)
-        v0[nm:2 * nm] = np.minimum(v0[nm:2 * nm], top_s)
-        bounds = ([(LOG_FLOOR, t) for t in top_p] + [(LOG_FLOOR, t) for t in top_s]
-                  + ([] if fixed_noise else [(-80.0, 80.0)] * nc) + [(-50.0, 50.0)] * (2 * nm))
-        res = minimize(f, v0, jac=True, method="L-BFGS-B", bounds=bounds,
-                       options=dict(maxiter=1000, ftol=tol, gtol=1e-9))
-        lp, ls, ln, ph = unpack(res.x)
-        return NuisanceFit(-res.fun * ref, lp, ls, np.asarray(ln), ph)
+        lo = np.r_[[LOG_FLOOR] * (2 * nm), [-80.0] * nc, [-50.0] * (2 * nm), [-1e3] * x0.pair.size]
+        hi = np.r_[top_p, top_s, [80.0] * nc, [50.0] * (2 * nm), [1e3] * x0.pair.size]
+        x = np.clip(x, lo, hi)
+
+        def value(v):
+            try:
+                return self.loglike(m, ker, x0.with_vector(v), outer=outer)
+            except np.linalg.LinAlgError:  # a trial step so extreme that S lost definiteness by round-off
+                return -np.inf
+
+        ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True)
+        lam = 1e-3
+        for self.iterations in range(1, 201):
+            # parameters held at a bound by their gradient are left out of the step
+            k = free & ~(((x <= lo) & (g < 0)) | ((x >= hi) & (g > 0))) & (np.diag(F) > 1e-8)
+            Fk = F[np.ix_(k, k)]
+            d = np.sqrt(np.maximum(np.diag(Fk), 1e-300))
+            A = Fk / np.outer(d, d)  # unit diagonal: the damping acts alike on every parameter
+            step = np.zeros_like(x)
+            while lam < 1e12:
+                try:
+                    step[k] = np.linalg.solve(A + (lam + 1e-10) * np.eye(len(d)), g[k] / d) / d
+                except np.linalg.LinAlgError:
+                    lam *= 10.0
+                    continue
+                trial = np.clip(x + step, lo, hi)
+                ll_t = value(trial)
+                if ll_t > ll:
+                    break
+                lam *= 10.0
+            else:
+                break
+            gain, x = ll_t - ll, trial
+            ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True)
+            lam = max(lam / 10.0, 1e-9)
+            if TRACE:
+                print(self.iterations, ll, gain, lam, float(step @ g))
+            if gain < tol and float(step @ g) < tol:
+                break
+        return x0.with_vector(x, loglike=ll)
 
 
 def _coherent(p, phase):

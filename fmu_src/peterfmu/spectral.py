@@ -165,7 +165,9 @@ class Kernels:
     driven mode-mirror cross term E[A conj(B)] per unit E[e^2] (a real force drives both poles
     coherently, which shapes the tails); ``ringdown_cross``: D(z) conj(D(z_image)), the same for the
     carried-in oscillation per unit mean a_0^2 over the segments (not zero when the segments catch
-    a coherent oscillation at related phases; it matters for lines a few bins from 0 Hz).
+    a coherent oscillation at related phases; it matters for lines a few bins from 0 Hz);
+    ``amplitude``/``amplitude_image``: D(z) itself (complex) for the mode and its mirror pole, for
+    the carried-in cross power of modes closer than the window can resolve.
     """
 
     ringdown: np.ndarray
@@ -174,6 +176,8 @@ class Kernels:
     driven_image: np.ndarray
     cross: np.ndarray
     ringdown_cross: np.ndarray
+    amplitude: np.ndarray
+    amplitude_image: np.ndarray
 
 
 def mode_kernels(mu, bins, L: int) -> Kernels:
@@ -193,4 +197,4 @@ def mode_kernels(mu, bins, L: int) -> Kernels:
     # Cauchy-Schwarz |cross|^2 <= d1 d2 holds exactly; keep it against round-off (S stays definite)
     bound = np.sqrt(d1 * d2)
     cross = np.where(np.abs(cross) > bound, cross / np.maximum(np.abs(cross), 1e-300) * bound, cross)
-    return Kernels(ring[0], ring[1], d1, d2, cross, amp[0] * amp[1].conj())
+    return Kernels(ring[0], ring[1], d1, d2, cross, amp[0] * amp[1].conj(), amp[0], amp[1])
