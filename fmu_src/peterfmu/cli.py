@@ -315,6 +315,25 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    """Benchmarks as ratios to same-run floors (peterfmu.bench); reports, never fails on timing."""
+    import json
+
+    from .bench import SECTIONS, bench
+
+    sections = args.only or list(SECTIONS)
+    bad = [s for s in sections if s not in SECTIONS]
+    if bad:
+        raise UserError(f"--only {bad[0]!r}: allowed " + ", ".join(SECTIONS))
+    say = (lambda s: print(s, file=sys.stderr)) if args.json else print
+    result = bench(quick=args.quick, sections=sections, progress=say)
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=1))
+    if args.json:
+        print(json.dumps(result))
+    return 0
+
+
 def cmd_demo(args) -> int:
     """The main job: build the FMUs, print the eigenfrequency tables, check the FMU against them."""
     from .demo import run_demo
@@ -408,6 +427,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor-asd", type=float, nargs=6, metavar="ASD",
                    help="white sensor noise on x y z theta eta phi [m or rad per sqrt(Hz)]")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("bench", help="speed of the FMUs, the diagnosis and the readers against same-run floors")
+    p.add_argument("--quick", action="store_true", help="small sizes, under a minute (CI)")
+    p.add_argument("--only", nargs="+", metavar="SECTION", help="run only these sections")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout (progress on stderr)")
+    p.add_argument("--out", help="also write the JSON object to this file")
+    p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("demo", help="main job: build, eigenfrequency tables, FMU check")
     p.add_argument("--out", default="build")

@@ -134,6 +134,8 @@ class PendulumSlave(RejectingSlave):
                                         getter=lambda i=i: self._y[i]))
         self.register_error_flag()
         self._stepper = None
+        by_name = {v.name: v.value_reference for v in self.vars.values()}
+        self._output_vrs = [by_name[o] for o in OUTPUTS]
 
     # --- variables -------------------------------------------------------------------------------
     def _setter(self, name):
@@ -145,6 +147,8 @@ class PendulumSlave(RejectingSlave):
     def _input_setter(self, i):
         def set_value(value):
             self._u[i] = value
+            if self._stepper is not None:
+                self._stepper.set_input(i, value)
             self._check_inputs()
         return set_value
 
@@ -174,22 +178,33 @@ class PendulumSlave(RejectingSlave):
             return
         A, B, C, _ = lin.state_space()
         self._stepper = Stepper(A, B, initial_state(lin, values.values), C)
-        self._stepper.u[:] = self._u
-        self._u = self._stepper.u  # the input setters now write where the step reads
+        for i, u in enumerate(self._u):
+            self._stepper.set_input(i, u)
         self._y = self._stepper.y.tolist()
 
     def do_step(self, current_time, step_size):
+        # the good path first and alone: this runs once per communication step (issue #7)
+        st = self._stepper
+        if st is not None and not self._u_bad and 0.0 <= step_size < math.inf:
+            if self.peterfmu_error:
+                self.peterfmu_error = False
+            st.step(None, step_size)
+            self._y = st.y.tolist()
+            return True
         self.peterfmu_error = False
-        if self._stepper is None:
+        if st is None:
             return self._reject("do_step called before a successful initialization")
         if not (step_size >= 0 and math.isfinite(step_size)):
             return self._reject(f"communication step size = {step_size!r} s: allowed a finite step >= 0")
-        if self._u_bad:
-            bad = [f"{n} = {u!r}" for n, u in zip(INPUTS, self._u) if not math.isfinite(u)]
-            return self._reject(f"input {', '.join(bad)} at t = {current_time} s: allowed finite values")
-        self._stepper.step(None, step_size)
-        self._y = self._stepper.y.tolist()
-        return True
+        bad = [f"{n} = {u!r}" for n, u in zip(INPUTS, self._u) if not math.isfinite(u)]
+        return self._reject(f"input {', '.join(bad)} at t = {current_time} s: allowed finite values")
+
+    def get_real(self, vrs):
+        """The six outputs in their own order come straight from the step's list (a co-simulation
+        master asks for exactly these every step); anything else through pythonfmu's look-up."""
+        if vrs == self._output_vrs:
+            return self._y
+        return super().get_real(vrs)
 
     # --- FMU state: the model's own state vector, not only the registered variables --------------
     def _get_fmu_state(self):
@@ -207,7 +222,10 @@ class PendulumSlave(RejectingSlave):
         if x is not None and self._stepper is not None:
             self._stepper.x = np.array(x, dtype=float)
         if u is not None:
-            self._u[:] = u  # in place: after initialization this is the stepper's input
+            self._u[:] = u
+            if self._stepper is not None:
+                for i, v in enumerate(self._u):
+                    self._stepper.set_input(i, v)
             self._check_inputs()
         if y is not None:
             self._y = list(y)

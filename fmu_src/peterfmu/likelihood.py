@@ -28,6 +28,8 @@ from .spectral import Spectra, mode_kernels
 BIN_CORRELATION = 1.0 + 2.0 * (4.0 / 9.0 + 1.0 / 36.0)
 """Variance inflation of sums over neighbouring Hann bins (see the module docstring)."""
 TRACE = False
+SCORING_STEPS = 30
+"""Fisher-scoring steps of a nuisance fit before L-BFGS-B takes over (:meth:`Whittle._fit`)."""
 LOG_FLOOR = -60.0
 """Lowest log power of a mode's nuisance (a mode with no line in the data goes there)."""
 
@@ -70,9 +72,13 @@ def modal(lin, spectra: Spectra, channel_index) -> Modal:
     return Modal(lam.imag / (2 * np.pi), np.exp(lam / spectra.fs), c, kappa)
 
 
-PAIR_BINS = 4.0
-"""Modes closer than this many bins of the segment DFT are one unresolved group: their carried-in
-amplitudes get a free complex correlation (see :class:`NuisanceFit`)."""
+PAIR_BINS = 8.0
+"""Modes closer than this many bins of the segment DFT get a correlation of their carried-in
+amplitudes (:class:`NuisanceFit`). Where their main lobes overlap (a few bins) the correlation is
+what keeps a coherent oscillation of a degenerate pair from looking like two independent ones.
+For every pair of modes the Cholesky parametrization is ill-conditioned (a mode's power can
+move into another mode's latent amplitude), so the pairs stop here; the likelihood steps where a
+pair crosses 8 bins, by a term that is ~1e-4 of the lines' own power in the bins between them."""
 
 
 @dataclass
@@ -90,14 +96,14 @@ class NuisanceFit:
     phase : ndarray, shape (2, m)
         (u, v) of each mode's coherent carried-in part, mean a_0^2 = p (u + i v) / sqrt(1 + u^2 + v^2).
     pair : ndarray, shape (2, npairs)
-        (Re, Im) of w for each unresolved mode pair (i < j, :meth:`Whittle.pairs`): the carried-in
-        amplitudes are a_i = xi_i and a_j = xi_j + w xi_i with independent xi of powers p_i, p_j
-        (a Cholesky factor of their covariance): p_i is the power the pair shares, p_j what mode j
-        carries on its own (E[a_i conj(a_j)] = conj(w) p_i, E|a_j|^2 = |w|^2 p_i + p_j). A coherent
-        swing (rank one in any basis) is then reachable exactly, p_j -> 0. Without it a degenerate
-        pair (the ideal swing) could only hold independent powers along whatever basis the model's
-        eigenvectors happen to have, and an effect that only turns that basis towards the record's
-        swing ellipse would "explain" the record.
+        (chi, psi) of each close mode pair (i, j) (:meth:`Whittle.pairs`): their carried-in
+        covariance is p_i v v^H + p_j v' v'^H with the unit vectors v = (cos chi, e^(i psi) sin chi)
+        and v' = (-e^(-i psi) sin chi, cos chi). So p_i and p_j are the powers along the principal
+        axes of the pair's carried-in motion and (chi, psi) its orientation and ellipticity; a
+        coherent oscillation (rank one in any basis) is p_j -> 0. Without it a degenerate pair
+        (the ideal swing) could only hold independent powers along whatever basis the model's
+        eigenvectors happen to have, and an effect that only turns that basis towards the
+        record's swing ellipse would "explain" the record.
     """
 
     loglike: float
@@ -153,11 +159,17 @@ class Whittle:
         return mode_kernels(m.poles, self.bins, self.s.nperseg)
 
     def pairs(self, m: Modal) -> np.ndarray:
-        """Index pairs (2, npairs) of modes closer than :data:`PAIR_BINS` bins."""
+        """Index pairs (2, npairs) of modes closer than :data:`PAIR_BINS` bins, whose carried-in
+        amplitudes get a correlation: the closest pairs first, each mode in one pair at most."""
         f = m.freqs_hz
         i, j = np.triu_indices(len(f), 1)
-        close = np.abs(f[i] - f[j]) < PAIR_BINS * self.s.df
-        return np.array([i[close], j[close]], dtype=int).reshape(2, -1)
+        gap = np.abs(f[i] - f[j])
+        used, out = set(), []
+        for k in np.argsort(gap, kind="stable"):
+            if gap[k] < PAIR_BINS * self.s.df and i[k] not in used and j[k] not in used:
+                used |= {i[k], j[k]}
+                out.append((i[k], j[k]))
+        return np.array(out, dtype=int).T.reshape(2, -1)
 
     def zero(self, m: Modal, log_p, log_s2, log_noise) -> NuisanceFit:
         """A nuisance with no coherent parts and no pair correlation."""
@@ -198,21 +210,41 @@ class Whittle:
         S[:, idx, idx] += np.exp(nf.log_noise) * self.wp
         return S
 
-    def _latent(self, m: Modal, ker, nf: NuisanceFit):
-        """The modes in unresolved pairs and their latent vectors (nb, nc, k), for the mode and its
-        mirror pole: u_i = D_i c_i + sum_j w_ij D_j c_j (see :class:`NuisanceFit`)."""
+    def _latent(self, m: Modal, ker, nf: NuisanceFit, derivative=False):
+        """The paired modes (i, j of each pair in turn) and their latent vectors (nb, nc, 2 npairs)
+        for the mode and its mirror pole: the carried-in covariance of a pair is
+        p_i v v^H + p_j v' v'^H with v = (cos chi, e^(i psi) sin chi), v' = (-e^(-i psi) sin chi,
+        cos chi) (see :class:`NuisanceFit`), so u = v_1 D_i c_i + v_2 D_j c_j. With ``derivative``
+        also d/dchi and d/dpsi of U and Ui (each (2, nb, nc, 2 npairs))."""
         lo, hi = self.pairs(m)
-        members = np.unique(np.r_[lo, hi]).astype(int)
+        members = np.ravel(np.column_stack([lo, hi])).astype(int)
         if not len(members):
-            return members, None, None
-        Dc = ker.amplitude[:, None, :] * m.vectors[None, :, :]
-        Di = ker.amplitude_image[:, None, :] * m.vectors.conj()[None, :, :]
-        U, Ui = Dc.copy(), Di.copy()
-        w = nf.pair[0] + 1j * nf.pair[1]
-        for k, (i, j) in enumerate(zip(lo, hi)):
-            U[:, :, i] += w[k] * Dc[:, :, j]
-            Ui[:, :, i] += np.conj(w[k]) * Di[:, :, j]
-        return members, U[:, :, members], Ui[:, :, members]
+            return (members, None, None) + ((None, None) if derivative else ())
+        chi, psi = nf.pair
+        c, s_, e = np.cos(chi), np.sin(chi), np.exp(1j * psi)
+        # rows: coefficient of mode i, of mode j; columns: latent a (power p_i), latent b (power p_j)
+        V = np.array([[c, -s_ / e], [e * s_, c]])            # (2, 2, npairs)
+        dchi = np.array([[-s_, -c / e], [e * c, -s_]])
+        dpsi = np.array([[0 * c, 1j * s_ / e], [1j * e * s_, 0 * c]])
+
+        def build(coef, conj):
+            Dc = ker.amplitude[:, None, :] * m.vectors[None, :, :]
+            Di = ker.amplitude_image[:, None, :] * m.vectors.conj()[None, :, :]
+            nb, nc = Dc.shape[:2]
+            U = np.empty((nb, nc, 2 * len(lo)), complex)
+            Ui = np.empty_like(U)
+            for k, (i, j) in enumerate(zip(lo, hi)):
+                for col in range(2):
+                    U[:, :, 2 * k + col] = coef[0, col, k] * Dc[:, :, i] + coef[1, col, k] * Dc[:, :, j]
+                    Ui[:, :, 2 * k + col] = (np.conj(coef[0, col, k]) * Di[:, :, i]
+                                             + np.conj(coef[1, col, k]) * Di[:, :, j])
+            return U, Ui
+
+        U, Ui = build(V, False)
+        if not derivative:
+            return members, U, Ui
+        (Uc, Uic), (Up, Uip) = build(dchi, False), build(dpsi, False)
+        return members, U, Ui, (Uc, Up), (Uic, Uip)
 
     def loglike(self, m: Modal, ker, nf: NuisanceFit, grad=False, outer=None, fisher=False):
         """Log-likelihood; with ``grad`` also its gradient in ``nf.vector()`` (the log powers, log
@@ -274,19 +306,14 @@ class Whittle:
         dn[np.arange(nc), :, np.arange(nc), np.arange(nc)] = (np.exp(nf.log_noise) * self.wp)[:, None]
         du = herm(pattern(ker.ringdown_cross * dr_du, C3))
         dv = herm(pattern(ker.ringdown_cross * dr_dv, C3))
-        lo, hi = self.pairs(m)
-        dw = np.zeros((2, len(lo), nb, nc, nc), dtype=complex)
-        if len(lo):
-            col = {int(mm): q for q, mm in enumerate(members)}
-            for k, (i, j) in enumerate(zip(lo, hi)):
-                q = col[int(i)]
-                Dc = ker.amplitude[:, :, None][:, j] * m.vectors[:, j][None, :]
-                Di = ker.amplitude_image[:, :, None][:, j] * m.vectors[:, j].conj()[None, :]
-                # S gains p_i (u u^H + u' u'^H), u = ... + w D_j c_j, u' = ... + conj(w) D'_j conj(c_j)
-                a = np.einsum("bi,bj->bij", Dc, U[:, :, q].conj())
-                ai = np.einsum("bi,bj->bij", Di, Ui[:, :, q].conj())
-                dw[0, k] = p[i] * herm(a + ai)
-                dw[1, k] = p[i] * herm(1j * a - 1j * ai)
+        dw = np.zeros((2, len(members) // 2, nb, nc, nc), dtype=complex)
+        if len(members):
+            _, _, _, dU, dUi = self._latent(m, ker, nf, derivative=True)
+            pm = p[members]
+            for t in range(2):  # chi, psi: S gains sum_k p_k (u_k u_k^H + u'_k u'_k^H)
+                X = np.einsum("bik,bjk,k->kbij", dU[t], U.conj(), pm) + np.einsum("bik,bjk,k->kbij", dUi[t], Ui.conj(), pm)
+                X = herm(X)
+                dw[t] = X[0::2] + X[1::2]
         return np.concatenate([dp, ds, dn, du, dv, dw.reshape(-1, nb, nc, nc)])
 
     def initial(self, m: Modal, ker):
@@ -335,7 +362,9 @@ class Whittle:
         A quasi-Newton method on the raw gradient stalls here: a component far below the data (a
         mode's excitation at 1e-13 of its line) has a gradient ~ its size in log space, so it sits
         on a plateau, and the Hessian spans ten decades between the line cores and the skirts.
-        The Fisher step g / F scales with 1 / size and walks off such plateaus."""
+        The Fisher step g / F scales with 1 / size and walks off such plateaus. But far from a
+        wrong model's optimum the Fisher information is a poor Hessian and scoring crawls: after
+        at most :data:`SCORING_STEPS` steps L-BFGS-B finishes from where scoring got to."""
         nm, nc = len(m.poles), len(x0.log_noise)
         outer = self._outer(m)
         free = np.ones(len(x0.vector()), bool)
@@ -347,8 +376,8 @@ class Whittle:
         big = np.log(100.0 * np.max(self.trace))
         top_p = big - np.log(np.maximum(ker.ringdown.max(axis=0), 1e-300))
         top_s = big - np.log(np.maximum(ker.driven.max(axis=0), 1e-300))
-        lo = np.r_[[LOG_FLOOR] * (2 * nm), [-80.0] * nc, [-50.0] * (2 * nm), [-1e3] * x0.pair.size]
-        hi = np.r_[top_p, top_s, [80.0] * nc, [50.0] * (2 * nm), [1e3] * x0.pair.size]
+        lo = np.r_[[LOG_FLOOR] * (2 * nm), [-80.0] * nc, [-50.0] * (2 * nm), [-50.0] * x0.pair.size]
+        hi = np.r_[top_p, top_s, [80.0] * nc, [50.0] * (2 * nm), [50.0] * x0.pair.size]
         x = np.clip(x, lo, hi)
 
         def value(v):
@@ -357,35 +386,69 @@ class Whittle:
             except np.linalg.LinAlgError:  # a trial step so extreme that S lost definiteness by round-off
                 return -np.inf
 
-        ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True)
+        # scoring runs on the powers themselves, not their logs: in logs a component at the floor
+        # has gradient and information ~ its size (a plateau no step leaves); linear, both stay finite
+        lin = np.zeros(len(x), bool)
+        lin[:2 * nm + nc] = True
+        zlo, zhi = np.where(lin, np.exp(lo), lo), np.where(lin, np.exp(np.minimum(hi, 700.0)), hi)
+
+        def to_x(z):
+            return np.where(lin, np.log(np.maximum(z, 1e-300)), z)
+
+        def scored(x):
+            ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True)
+            jac = np.where(lin, np.exp(x), 1.0)  # dz/dx
+            return ll, g / jac, F / np.outer(jac, jac)
+
+        z = np.where(lin, np.exp(x), x)
+        ll, g, F = scored(x)
         lam = 1e-3
-        for self.iterations in range(1, 201):
-            # parameters held at a bound by their gradient are left out of the step
-            k = free & ~(((x <= lo) & (g < 0)) | ((x >= hi) & (g > 0))) & (np.diag(F) > 1e-8)
+        for self.iterations in range(1, SCORING_STEPS + 1):
+            # parameters held at a bound by their gradient, or that the data do not see, stay put
+            k = free & ~(((z <= zlo) & (g < 0)) | ((z >= zhi) & (g > 0))) & (np.diag(F) > 0)
             Fk = F[np.ix_(k, k)]
-            d = np.sqrt(np.maximum(np.diag(Fk), 1e-300))
+            d = np.sqrt(np.diag(Fk))
             A = Fk / np.outer(d, d)  # unit diagonal: the damping acts alike on every parameter
-            step = np.zeros_like(x)
+            step = np.zeros_like(z)
             while lam < 1e12:
                 try:
                     step[k] = np.linalg.solve(A + (lam + 1e-10) * np.eye(len(d)), g[k] / d) / d
                 except np.linalg.LinAlgError:
                     lam *= 10.0
                     continue
-                trial = np.clip(x + step, lo, hi)
-                ll_t = value(trial)
+                trial = np.clip(z + step, zlo, zhi)
+                ll_t = value(to_x(trial))
                 if ll_t > ll:
                     break
                 lam *= 10.0
             else:
                 break
-            gain, x = ll_t - ll, trial
-            ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True)
+            gain, z = ll_t - ll, trial
+            x = to_x(z)
+            ll, g, F = scored(x)
             lam = max(lam / 10.0, 1e-9)
             if TRACE:
                 print(self.iterations, ll, gain, lam, float(step @ g))
             if gain < tol and float(step @ g) < tol:
-                break
+                return x0.with_vector(x, loglike=ll)
+        k = free
+
+        def f(v):
+            full = x.copy()
+            full[k] = v
+            try:
+                val, grad = self.loglike(m, ker, x0.with_vector(full), grad=True, outer=outer)
+            except np.linalg.LinAlgError:
+                return 1e300, np.zeros(len(v))
+            return -val / scale, -grad[k] / scale
+
+        scale = abs(ll) + 1.0
+        res = minimize(f, x[k], jac=True, method="L-BFGS-B", bounds=list(zip(lo[k], hi[k])),
+                       options=dict(maxiter=2000, ftol=tol / scale, gtol=1e-12))
+        if -res.fun * scale > ll:
+            x = x.copy()
+            x[k] = res.x
+            ll = -res.fun * scale
         return x0.with_vector(x, loglike=ll)
 
 

@@ -85,8 +85,11 @@ class Stepper:
 
     The transition matrices are cached per step size, keyed by the step rounded to
     :data:`STEP_DIGITS` significant digits (so a host's round-off in h reuses the cache entry).
-    One step is one matrix-vector product with [[Phi, Gamma], [C Phi, C Gamma]] into preallocated
-    buffers (the FMU's per-step cost; the same h as last time skips the cache look-up).
+    One step is one matrix-vector product [x'; y] = [[Phi, Gamma], [C Phi, C Gamma]] [x; u]
+    written straight into the other of two buffers laid out [u, x, y] (so [u, x] is read and
+    [x', y] written contiguously: no copy, no allocation; the same h as last time skips the cache
+    look-up). The input lives in both buffers; write it with :meth:`set_input` or pass it to
+    :meth:`step`.
 
     Parameters
     ----------
@@ -105,11 +108,15 @@ class Stepper:
         self.B = np.asarray(B, dtype=float)
         self.C = None if C is None else np.asarray(C, dtype=float)
         n, m = self.B.shape
-        self._n = n
-        self._xu = np.zeros(n + m)
-        self.u = self._xu[n:]
-        """The held input (a view the caller may write into instead of passing u to :meth:`step`)."""
-        self._buf = np.zeros(n + (0 if C is None else self.C.shape[0]))
+        p = 0 if C is None else self.C.shape[0]
+        self._n, self._m = n, m
+        self._Z = (np.zeros(m + n + p), np.zeros(m + n + p))
+        self._in = tuple(Z[:m + n] for Z in self._Z)
+        self._out = tuple(Z[m:] for Z in self._Z)
+        self._xs = tuple(Z[m:m + n] for Z in self._Z)
+        self._ys = tuple(Z[m + n:] for Z in self._Z)
+        self._us = tuple(Z[:m] for Z in self._Z)
+        self._k = 0  # the buffer holding the current state
         self.x = np.zeros(n) if x0 is None else x0
         self._cache: dict[float, tuple] = {}
         self._max = max_cached
@@ -119,18 +126,29 @@ class Stepper:
     @property
     def x(self) -> np.ndarray:
         """The state (a view: copy it to keep it)."""
-        return self._buf[:self._n]
+        return self._xs[self._k]
 
     @x.setter
     def x(self, value):
-        self._buf[:self._n] = value
+        k = self._k
+        self._xs[k][:] = value
         if self.C is not None:
-            self._buf[self._n:] = self.C @ self._buf[:self._n]
+            self._ys[k][:] = self.C @ self._xs[k]
 
     @property
     def y(self) -> np.ndarray:
-        """Outputs C x (a view)."""
-        return self._buf[self._n:]
+        """Outputs C x (a view, valid until the next step)."""
+        return self._ys[self._k]
+
+    @property
+    def u(self) -> np.ndarray:
+        """The held input (read-only view: write with :meth:`set_input`)."""
+        return self._us[self._k]
+
+    def set_input(self, i: int, value: float) -> None:
+        """Hold ``value`` on input ``i`` from the next step on."""
+        self._us[0][i] = value
+        self._us[1][i] = value
 
     def matrices(self, h: float):
         """(Phi, Gamma) for step ``h`` [s] from the cache, computing them once."""
@@ -143,7 +161,7 @@ class Stepper:
             if len(self._cache) >= self._max:
                 self._cache.pop(next(iter(self._cache)))
             phi, gamma = zoh(self.A, self.B, h)
-            G = np.hstack([phi, gamma])
+            G = np.hstack([phi, gamma])[:, np.r_[self._n:self._n + self._m, 0:self._n]]  # columns [u, x]
             if self.C is not None:
                 G = np.vstack([G, self.C @ G])
             hit = self._cache[key] = ((phi, gamma), G)
@@ -157,12 +175,13 @@ class Stepper:
         if h != last_h:
             G = self._entry(h)[1]
             self._last = (h, G)
-        xu = self._xu
-        xu[:self._n] = self._buf[:self._n]
         if u is not None:
-            self.u[:] = u
-        np.dot(G, xu, out=self._buf)
-        return self._buf[:self._n]
+            self._us[0][:] = u
+            self._us[1][:] = u
+        k = self._k
+        np.dot(G, self._in[k], out=self._out[1 - k])
+        self._k = 1 - k
+        return self._xs[1 - k]
 
 
 def simulate(A, B, C, x0, u, h: float) -> np.ndarray:
