@@ -26,6 +26,21 @@ def test_csv_with_a_subset_of_channels_reads_in_model_order(tmp_path, record):
     np.testing.assert_array_equal(m.channels["x"], record["x"])
 
 
+def test_fast_csv_reader_gives_loadtxts_numbers_bit_for_bit(tmp_path):
+    """read_csv uses pandas' C parser (ten times numpy.loadtxt, peterfmu bench): on 17-digit values
+    over 30 decades it must return exactly loadtxt's doubles; a short row is still refused."""
+    rng = np.random.default_rng(1)
+    t = np.arange(2000) / 25.0
+    cols = {"time": t, "x": rng.standard_normal(2000) * 10.0 ** rng.uniform(-20, -2, 2000)}
+    path = tmp_path / "r.csv"
+    np.savetxt(path, np.column_stack(list(cols.values())), delimiter=",", header="time,x", comments="", fmt="%.17g")
+    m = read_measurement(path)
+    np.testing.assert_array_equal(m.channels["x"], np.loadtxt(path, delimiter=",", skiprows=1)[:, 1])
+    path.write_text(path.read_text() + "80.0\n")
+    with pytest.raises(DataError, match=r"not a table of numbers under the header"):
+        read_measurement(path)
+
+
 def test_hdf5_datasets_and_table_read_the_same(tmp_path, record):
     import h5py
     with h5py.File(tmp_path / "a.h5", "w") as f:

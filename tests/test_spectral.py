@@ -32,6 +32,22 @@ def test_closed_form_line_shapes_equal_the_direct_sums(mu):
         assert k.driven[n, 0] == pytest.approx(driven, rel=1e-9)
 
 
+@pytest.mark.parametrize("offset", [0.0, 1e-9, 1e-6, 1e-4, 3e-3, -9.9e-3, 1.01e-2, 0.03])
+@pytest.mark.parametrize("damping", [0.0, 1e-5])
+def test_line_shapes_stay_exact_for_a_pole_on_a_bin(offset, damping):
+    """An undamped pole on (or within 1e-9 .. 0.03 bins of) a DFT bin is a removable singularity of
+    the closed forms, whose round-off grew to 1e25 of the line there (it made a 40-unit dip in the
+    profile likelihood of a swing doublet when one line crossed a bin). With the interpolation of
+    :data:`peterfmu.spectral.NEAR_BIN` the kernels equal the direct sums to 1e-7 of the line's peak
+    at the pole's bin, its neighbours and far away (measured: 3e-8)."""
+    L, bins = 256, np.array([1.0, 2.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0, 10.3, 13.0, 40.0])
+    mu = np.exp(2j * np.pi * (10.0 + offset) / L - damping)
+    k = mode_kernels(mu, bins, L)
+    brute = np.array([_brute(mu, b, L) for b in bins])
+    for got, want in ((k.ringdown[:, 0], brute[:, 0]), (k.driven[:, 0], brute[:, 1])):
+        assert np.max(np.abs(got - want)) < 1e-7 * want.max()
+
+
 def test_expected_periodogram_of_a_noise_driven_oscillator_matches_monte_carlo():
     """An undamped oscillator driven by a real white force (non-circular innovations) started at
     rest: the averaged Hann periodogram of 300 realizations equals driven + image + 2 Re(kappa cross)

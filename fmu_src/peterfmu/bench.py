@@ -213,11 +213,11 @@ def _record(duration, fs, seed=3):
 def diagnosis(quick: bool, workdir: Path, progress=print) -> dict:
     """diagnose on synthetic records in a child process (its own peak memory), against welch."""
     from .spectral import segment_length
-    cases = [("20 min, 25 Hz", 1200.0, "swing_anisotropy,damping,kappa_t")] if quick else [
-        ("2 h, 25 Hz", 7200.0, "all"), ("1 day, 25 Hz", 86400.0, "all")]
+    cases = [("2 h, 2 Hz", 7200.0, 2.0, "kappa_t")] if quick else [
+        ("2 h, 25 Hz", 7200.0, 25.0, "all"), ("1 day, 25 Hz", 86400.0, 25.0, "all")]
     out = {}
-    for label, duration, names in cases:
-        syn = _record(duration, 25.0)
+    for label, duration, fs, names in cases:
+        syn = _record(duration, fs)
         path = workdir / f"record_{int(duration)}.h5"
         syn.to_hdf5(path)
         env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -226,7 +226,7 @@ def diagnosis(quick: bool, workdir: Path, progress=print) -> dict:
         if res.returncode != 0:
             raise RuntimeError(f"diagnose on the {label} record failed:\n{res.stderr[-2000:]}")
         row = json.loads(res.stdout.strip().splitlines()[-1])
-        w = welch_time(syn.outputs, 25.0, segment_length(len(syn.outputs)))
+        w = welch_time(syn.outputs, fs, segment_length(len(syn.outputs)))
         row.update(samples_per_channel=len(syn.outputs), candidates=names, welch_s=w,
                    ratio_to_welch=row["wall_s"] / w)
         out[label] = row

@@ -222,7 +222,29 @@ class Problem:
                 out.append(p)
             if len(out) >= limit:
                 break
+        if not readout:
+            out = [self._match_lines(effects, p, search) for p in out]
         return out or [dict(base_params)]
+
+    def _match_lines(self, effects, p, search):
+        """``p`` moved (Nelder-Mead on :meth:`line_mismatch`, no likelihood) until the modes sit on
+        the data's lines: the grid is a fraction of a bin too coarse for a resolved line, and the
+        profile likelihood of a misplaced line has local optima (the nuisance absorbs part of the
+        offset) that a search started a few tenths of a bin away can stall in."""
+        keys = list(search)
+        x0 = np.array([p[k] for k in keys])
+        scale = np.array([(hi - lo) / 120 for lo, hi in search.values()])
+        bounds = [self.bounds(effects, k) for k in keys]
+
+        def f(u):
+            x = x0 + u * scale
+            if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
+                return np.inf
+            return self.line_mismatch(effects, {**p, **dict(zip(keys, x))})
+
+        f0 = f(np.zeros(len(keys)))
+        u, fun = nelder_mead(f, len(keys), (1.0, 0.1), xatol=1e-3, fatol=1e-5, maxfev=100 * len(keys))
+        return {**p, **dict(zip(keys, x0 + u * scale))} if fun < f0 else p
 
     def fit(self, effects, names, fixed=None, limit=2) -> Fit:
         """Maximise the profile likelihood over the parameters ``names`` with ``effects`` in the model
@@ -276,29 +298,47 @@ class Problem:
         ll, nf = self.profile(effects, params, start=best[2])
         return Fit(effects, params, ll, nf, len(names))
 
-    def polish(self, fit: Fit, names) -> Fit:
+    def polish(self, fit: Fit, names, rounds: int = 3) -> Fit:
         """``fit`` with the parameters ``names`` refined on the full likelihood, warm-started from
         its nuisance (the searches run on the line cores with cold nuisance starts; the full
-        likelihood is smooth near their optimum). Never worse than ``fit``."""
+        likelihood is smooth near their optimum): Newton steps on central differences taken at
+        ~1 sigma (:func:`curvature`). Never worse than ``fit``."""
         names = tuple(names)
         if not names:
             return fit
-        x0 = np.array([fit.parameters[n] for n in names])
-        scale = np.array([_step(n, v, self.bounds(fit.effects, n)) for n, v in zip(names, x0)])
+        x = np.array([fit.parameters[n] for n in names])
+        bounds = [self.bounds(fit.effects, n) for n in names]
+        h = np.array([0.1 * _step(n, v, b) for n, v, b in zip(names, x, bounds)])
+        best = fit
 
-        def negll(u):
+        def negll(v):
+            if any(not (lo <= vi <= hi) for vi, (lo, hi) in zip(v, bounds)):
+                return np.inf
             try:
-                return -self.profile(fit.effects, {**fit.parameters, **dict(zip(names, x0 + u * scale))},
-                                     start=fit.nuisance)[0]
+                return -self.profile(fit.effects, {**fit.parameters, **dict(zip(names, v))}, start=best.nuisance)[0]
             except (ParameterError, np.linalg.LinAlgError):
                 return np.inf
 
-        u, fun = nelder_mead(negll, len(names), (1.0, 0.1), xatol=1e-4, fatol=0.01, maxfev=80 * len(names) + 40)
-        if not -fun > fit.loglike:
-            return fit
-        params = {**fit.parameters, **dict(zip(names, x0 + u * scale))}
-        ll, nf = self.profile(fit.effects, params, start=fit.nuisance)
-        return Fit(fit.effects, params, ll, nf, fit.n_fitted)
+        for _ in range(rounds):
+            H, g, h = curvature(negll, x, h, gradient=True)
+            if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g))):
+                break  # a bound within a step: keep what we have
+            try:
+                step = -np.linalg.solve(H, g) if np.all(np.linalg.eigvalsh(H) > 0) else -g / np.abs(np.diag(H))
+            except np.linalg.LinAlgError:
+                break
+            step = np.clip(step, -10 * h, 10 * h)  # no leap beyond the quadratic neighbourhood
+            new = x + step
+            f_new = negll(new)
+            if not f_new < -best.loglike:
+                break
+            params = {**fit.parameters, **dict(zip(names, new))}
+            ll, nf = self.profile(fit.effects, params, start=best.nuisance)
+            best = Fit(fit.effects, params, ll, nf, fit.n_fitted)
+            x = new
+            if np.all(np.abs(step) < 0.1 * h):
+                break
+        return best
 
     # -- scoring ------------------------------------------------------------------------------
     def compare(self, effects=()) -> "Comparison":
@@ -325,6 +365,35 @@ def _step(name, value, bounds):
     if value != 0:
         return 0.01 * abs(value) if lo > 0 else 0.05 * abs(value)
     return 1e-3 * (hi - lo)
+
+
+def curvature(f, x0, h0, max_rounds: int = 2, gradient: bool = False):
+    """Hessian of f at x0 by central differences, the steps refined to ~1 sigma of -f's curvature
+    (with ``gradient``: also the gradient from the same evaluations, and the steps used)."""
+    x0 = np.asarray(x0, float)
+    h = np.asarray(h0, float).copy()
+    k = len(x0)
+    f0 = f(x0)
+    g = np.zeros(k)
+    for r in range(max_rounds):
+        H = np.zeros((k, k))
+        for i in range(k):
+            e = np.zeros(k)
+            e[i] = h[i]
+            fp, fm = f(x0 + e), f(x0 - e)
+            H[i, i] = (fp - 2 * f0 + fm) / h[i] ** 2
+            g[i] = (fp - fm) / (2 * h[i])
+        new_h = np.where(np.diag(H) > 0, 1.0 / np.sqrt(np.abs(np.diag(H))), h * 10)
+        if np.all(np.abs(np.log(new_h / h)) < np.log(3.0)) or r == max_rounds - 1:
+            break  # the off-diagonal terms below use the same steps as the diagonal ones
+        h = new_h
+    for i in range(k):
+        for j in range(i + 1, k):
+            ei, ej = np.zeros(k), np.zeros(k)
+            ei[i], ej[j] = h[i], h[j]
+            H[i, j] = H[j, i] = (f(x0 + ei + ej) - f(x0 + ei - ej) - f(x0 - ei + ej) + f(x0 - ei - ej)) / (
+                4 * h[i] * h[j])
+    return (H, g, h) if gradient else H
 
 
 def nelder_mead(f, n, sizes, xatol, fatol, maxfev):

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .compare import Problem, _step, candidate
+from .compare import Problem, _step, candidate, curvature
 from .effects import resolve
 from .parameters import ParameterError
 
@@ -43,31 +43,6 @@ class FitResult:
         return {"effects": list(self.effects), "error": self.error, "loglike": self.loglike,
                 "parameters": {n: {"value": self.values[n], "sigma": self.errors[n]} for n in self.names},
                 "correlation": {"names": list(self.names), "matrix": self.correlation.tolist()}}
-
-
-def curvature(f, x0, h0, max_rounds: int = 2):
-    """Hessian of f at x0 by central differences, the steps refined to ~1 sigma of -f's curvature."""
-    x0 = np.asarray(x0, float)
-    h = np.asarray(h0, float).copy()
-    k = len(x0)
-    f0 = f(x0)
-    for _ in range(max_rounds):
-        H = np.zeros((k, k))
-        for i in range(k):
-            e = np.zeros(k)
-            e[i] = h[i]
-            H[i, i] = (f(x0 + e) - 2 * f0 + f(x0 - e)) / h[i] ** 2
-        new_h = np.where(np.diag(H) > 0, 1.0 / np.sqrt(np.abs(np.diag(H))), h * 10)
-        if np.all(np.abs(np.log(new_h / h)) < np.log(3.0)):
-            break
-        h = new_h
-    for i in range(k):
-        for j in range(i + 1, k):
-            ei, ej = np.zeros(k), np.zeros(k)
-            ei[i], ej[j] = h[i], h[j]
-            H[i, j] = H[j, i] = (f(x0 + ei + ej) - f(x0 + ei - ej) - f(x0 - ei + ej) + f(x0 - ei - ej)) / (
-                4 * h[i] * h[j])
-    return H
 
 
 def fit(measurement, effects=(), params=(), model="single", overrides=None, problem=None) -> FitResult:

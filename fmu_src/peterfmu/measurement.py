@@ -147,14 +147,33 @@ def read_csv(path, gaps: str = "segment") -> Measurement:
     with open(path) as f:
         header = f.readline().strip()
     names = [n.strip().strip('"') for n in header.split(",")]
-    try:
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    except ValueError as err:
-        raise DataError(f"{path}: not a table of numbers under the header ({err})") from None
+    data = _read_numbers(path, len(names))
     if data.shape[1] != len(names):
         raise DataError(f"{path}: {data.shape[1]} columns of numbers under {len(names)} names")
     columns = {n: data[:, i] for i, n in enumerate(names)}
     return _validate(path, names, columns.get("time", []), columns, gaps)
+
+
+def _read_numbers(path: Path, ncols: int) -> np.ndarray:
+    """The numbers under the header: pandas' C parser when pandas is there (ten times numpy's on a
+    1-day record, see ``peterfmu bench``), ``numpy.loadtxt`` otherwise and whenever pandas found a
+    NaN (pandas pads a short row with NaN; loadtxt refuses it, and still reads a written "nan")."""
+    try:
+        import pandas as pd
+    except ImportError:
+        pd = None
+    if pd is not None:
+        try:
+            data = pd.read_csv(path, header=None, skiprows=1, dtype=float, engine="c", on_bad_lines="error",
+                               skip_blank_lines=True).to_numpy()
+        except (ValueError, pd.errors.ParserError, pd.errors.EmptyDataError):
+            data = None  # the strict reader below says what is wrong
+        if data is not None and data.ndim == 2 and data.shape[1] == ncols and not np.isnan(data).any():
+            return data
+    try:
+        return np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError as err:
+        raise DataError(f"{path}: not a table of numbers under the header ({err})") from None
 
 
 def read_hdf5(path, group: str = "/", gaps: str = "segment") -> Measurement:

@@ -180,15 +180,50 @@ class Kernels:
     amplitude_image: np.ndarray
 
 
+NEAR_BIN = 1e-2
+"""Half-width [bins] around a removable singularity of the closed forms (a nearly undamped pole
+within NEAR_BIN of a bin or of its Hann neighbours), where their round-off (~1e-12 / offset^2 of the
+line's peak) would grow without bound: there the kernels are the cubic Lagrange interpolation
+between the pole shifted to -2, -1, +1, +2 NEAR_BIN (interpolation error ~NEAR_BIN^4; both ~1e-7 of
+the peak, tested against the direct sums)."""
+_NODES = np.array([-2.0, -1.0, 1.0, 2.0])
+
+
 def mode_kernels(mu, bins, L: int) -> Kernels:
     """Expected windowed periodogram of modes with discrete-time poles ``mu`` (|mu| <= 1, shape (m,))
     at DFT ``bins`` (shape (nb,), may be fractional) of segments of ``L`` samples (Hann window)."""
     mu = np.atleast_1d(np.asarray(mu, dtype=complex))
     b = np.asarray(bins, float)[:, None]
+    mu2 = np.broadcast_to(mu[None, :], (len(b), len(mu)))
+    # signed distance [bins] of each pole to the nearest singular bin; only a nearly undamped pole
+    # comes close to one (|1 - z theta_k| >= 1 - |mu|)
+    u = np.angle(mu2) * L / (2 * np.pi) - b
+    off = u - np.round(u)
+    near = (np.abs(off) < NEAR_BIN) & ((1.0 - np.abs(mu2)) * L < 2 * np.pi * NEAR_BIN)
+    out = _kernels(mu2, b, L)
+    cols = np.flatnonzero(near.any(axis=0))
+    if len(cols) == 0:
+        return out
+    m, o, nr = mu2[:, cols], off[:, cols] / NEAR_BIN, near[:, cols]
+    acc = None
+    for k, node in enumerate(_NODES):
+        others = np.delete(_NODES, k)
+        weight = np.prod([(o - x) / (node - x) for x in others], axis=0)
+        ker = _kernels(m * np.exp(2j * np.pi * NEAR_BIN * (node - o) / L), b, L)
+        terms = [weight * v for v in vars(ker).values()]
+        acc = terms if acc is None else [a_ + t_ for a_, t_ in zip(acc, terms)]
+    for name, interp in zip(vars(out), acc):
+        arr = getattr(out, name)
+        arr[:, cols] = np.where(nr, interp, arr[:, cols])
+    return out
+
+
+def _kernels(mu, b, L: int) -> Kernels:
+    """:func:`mode_kernels` in closed form for poles ``mu`` of shape (nb, m) at bins ``b`` (nb, 1)."""
     rot = np.exp(-2j * np.pi * b / L)
     rot_last = np.exp(-2j * np.pi * b * ((L - 1) / L))  # = exp(2 pi i b / L) for integer bins
-    z1, z2 = mu[None, :] * rot, mu.conj()[None, :] * rot
-    l1, l2 = mu[None, :] ** (L - 1) * rot_last, mu.conj()[None, :] ** (L - 1) * rot_last
+    z1, z2 = mu * rot, mu.conj() * rot
+    l1, l2 = mu ** (L - 1) * rot_last, mu.conj() ** (L - 1) * rot_last
     amp = [(1.0 - z * zl) * _hann_terms(z, L)[1] for z, zl in ((z1, l1), (z2, l2))]
     ring = [np.abs(a) ** 2 for a in amp]
     d1 = np.maximum(_driven(z1, l1, z1, l1, L).real, 0.0)
