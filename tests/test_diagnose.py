@@ -82,3 +82,65 @@ def test_a_line_outside_the_catalogue_is_reported_unexplained():
     d = diagnose(m, names=CANDIDATES, workers=2)
     near = [u for u in d.unexplained if abs(u["frequency_hz"] - 0.3) < 2e-3]
     assert near and "x" in near[0]["channels"] and near[0]["hint"]
+
+
+# -- each catalogue effect hidden at a detectable size (issue #5, item 7) --------------------------
+# (effect, hidden values, overrides of the model, candidates it competes with). Detectability ends
+# (README, "Where detectability ends"): misalignment in the consistent model (no splitting; only
+# channel content), damping below loss ~ 1/(f T_segment), inertia_asymmetry always in 2 h records.
+HIDDEN = [
+    ("misalignment", dict(theta0=0.036, eta0=-0.0084), {"paper_eq1": True},
+     ["misalignment", "swing_anisotropy", "sensor_crosstalk", "damping"]),
+    ("damping", dict(loss_swing=0.01), {}, ["damping", "swing_anisotropy", "kappa_t", "l0"]),
+    ("sensor_crosstalk", dict(xtalk_rx=0.02, xtalk_ry=-0.01), {},
+     ["sensor_crosstalk", "lever_coupling", "misalignment", "damping"]),
+    ("lever_coupling", dict(lever_kx=5.0, lever_ky=-3.0), {},
+     ["lever_coupling", "sensor_crosstalk", "misalignment", "damping"]),
+]
+
+
+@pytest.mark.parametrize("effect, hidden, overrides, names", HIDDEN, ids=[h[0] for h in HIDDEN])
+def test_each_hidden_effect_is_selected_first_halves_the_error_and_is_fitted_right(effect, hidden, overrides,
+                                                                                   names):
+    """The effect hidden in a 2 h, 2 Hz record: the ideal model fails (error > 2), the effect is
+    selected first, the error falls by at least half, and each fitted parameter is within 4 sigma
+    of the truth (sigma from peterfmu fit's curvature; 4 sigma: a 1e-4 false alarm per parameter)."""
+    m = record({**hidden, **overrides}, [effect] if effect != "misalignment" else [], seed=21)
+    d = diagnose(m, overrides=overrides, names=names, workers=2)
+    assert d.baseline.error > 2.0
+    assert d.selected and d.selected[0].name == effect
+    assert d.selected[0].error < 0.5 * d.baseline.error
+    res = fit(m, [effect], overrides=overrides)
+    for name, truth in hidden.items():
+        # (theta0, eta0) and (-theta0, -eta0) differ only in phases the record does not fix
+        est = res.values[name] if effect != "misalignment" else abs(res.values[name]) * np.sign(truth)
+        assert abs(est - truth) < 4 * res.errors[name], (name, res.values[name], res.errors[name])
+
+
+def test_two_hidden_effects_are_both_selected():
+    """The bundled story's mechanism (swing_anisotropy + sensor_crosstalk, peterfmu.story.RECIPE):
+    both are selected, the error falls at each step, and misalignment is not selected."""
+    from peterfmu.story import RECIPE
+    m = record(dict(RECIPE["values"]), RECIPE["effects"], seed=23)
+    d = diagnose(m, names=["swing_anisotropy", "sensor_crosstalk", "misalignment", "damping"], workers=2)
+    names = [s.name for s in d.selected]
+    assert set(names) == {"swing_anisotropy", "sensor_crosstalk"}
+    errs = [d.baseline.error] + [s.error for s in d.selected]
+    assert all(b < a for a, b in zip(errs, errs[1:]))
+
+
+def test_pulls_of_a_re_estimate_have_unit_width():
+    """peterfmu fit's sigma is right: kappa_t hidden 1 % off its default in 16 records (seeds
+    100..115, 2 h at 2 Hz); the pulls (estimate - truth) / sigma have mean within 0.75 of 0 (3 sigma
+    of a 16-sample mean) and a standard deviation between 0.6 and 1.6 (a 16-sample std scatters by
+    ~18 %; this catches a sigma wrong by a factor 1.7)."""
+    from peterfmu.parameters import PARAMETERS
+    truth = PARAMETERS["kappa_t"].default * 1.01
+    pulls = []
+    for seed in range(100, 116):
+        m = record({"kappa_t": truth}, seed=seed)
+        res = fit(m, params=["kappa_t"])
+        pulls.append((res.values["kappa_t"] - truth) / res.errors["kappa_t"])
+    pulls = np.array(pulls)
+    assert abs(pulls.mean()) < 0.75, pulls
+    assert 0.6 < pulls.std(ddof=1) < 1.6, pulls

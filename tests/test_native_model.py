@@ -74,3 +74,20 @@ def test_effect_without_a_native_implementation_is_refused():
     with pytest.raises(ValueError, match=r"effect 'damping' has no native implementation: allowed sensor_crosstalk"):
         params_header("single", [Fake()])
     assert "PF_xtalk_rz" in params_header("single", resolve(["sensor_crosstalk"]))
+
+
+@pytest.mark.parametrize("r", [(0.02, -0.01, 0.05), (1e-9, 0.0, -2e-9), (0.0, 0.0, 0.0)])
+def test_c_sensor_crosstalk_is_the_same_exact_rotation_as_python(r):
+    """sensor_crosstalk built into a native FMU: its readout C equals the Python model's (the exact
+    rotation exp(-[r]x), Rodrigues; series below |r| = 1e-6) to 1e-14 of C's largest entry, and the
+    frame rotation is orthogonal to round-off."""
+    from peterfmu.effects import rotation
+    eff = resolve(["sensor_crosstalk"])
+    nm = NativeModel("single", eff)
+    over = dict(zip(("xtalk_rx", "xtalk_ry", "xtalk_rz"), r))
+    vals = Values("single", over, extra=tuple(p for e in eff for p in e.params)).values
+    _, _, C, _ = nm.assemble(vals)
+    ref = assemble("single", over, eff).state_space()[2]
+    assert np.max(np.abs(C - ref)) <= 1e-14 * np.max(np.abs(ref))
+    R = rotation(np.array(r))
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-15)

@@ -101,6 +101,11 @@ class Fit:
     n_fitted: int = 0
 
 
+SEARCH = "gradient"
+"""How multi-parameter candidates are searched: "gradient" (L-BFGS-B, envelope gradients) or
+"nelder-mead"."""
+
+
 class Problem:
     """A record and a model family: everything needed to fit and score variants of the model.
 
@@ -286,10 +291,12 @@ class Problem:
                 u, fun = (np.atleast_1d(res.x), res.fun) if res.fun < f0 else (np.zeros(1), f0)
                 if res.fun >= f0:
                     f(u)  # leave the warm start at the chosen point
-            else:
+            elif SEARCH == "nelder-mead":
                 u, fun = nelder_mead(f, len(names), (1.0, 0.2), xatol=1e-3, fatol=0.05,
                                      maxfev=60 * len(names) + 20)
                 f(u)  # leave the warm start at the chosen point
+            else:
+                u, fun = self._gradient_search(effects, names, fixed, x0, scale, bounds, f, warm)
             if warm["x"] is not None and (best is None or fun < best[0]):
                 best = (fun, dict(zip(names, x0 + u * scale)), warm["x"])
         if best is None:
@@ -298,47 +305,99 @@ class Problem:
         ll, nf = self.profile(effects, params, start=best[2])
         return Fit(effects, params, ll, nf, len(names))
 
-    def polish(self, fit: Fit, names, rounds: int = 3) -> Fit:
+    def envelope_gradient(self, effects, params, names, nf, h, ll0, whittle=None):
+        """Gradient of the line-core profile log-likelihood in the parameters ``names`` at
+        ``params``, whose nuisance optimum is ``nf``: by the envelope theorem it is the partial
+        derivative at the nuisance held, here by central differences of steps ``h`` (one-sided at a
+        bound). Costs 2 k likelihood evaluations instead of 2 k nuisance fits. ``whittle``: the full
+        likelihood instead of the line cores."""
+        w = whittle or self.core
+        g = np.zeros(len(names))
+        npair = nf.pair.shape[1]
+        for i, n in enumerate(names):
+            vals = []
+            for sgn in (1.0, -1.0):
+                p = {**params, n: params[n] + sgn * h[i]}
+                try:
+                    md = self.modal(effects, p)
+                    if w.pairs(md).shape[1] != npair:
+                        raise ParameterError("the mode pairs changed")
+                    vals.append(w.loglike(md, w.kernels(md), nf))
+                except (ParameterError, np.linalg.LinAlgError):
+                    vals.append(None)
+            up, down = vals
+            if up is not None and down is not None:
+                g[i] = (up - down) / (2 * h[i])
+            elif up is not None:
+                g[i] = (up - ll0) / h[i]
+            elif down is not None:
+                g[i] = (ll0 - down) / h[i]
+        return g
+
+    def _gradient_search(self, effects, names, fixed, x0, scale, bounds, f, warm):
+        """L-BFGS-B on the line-core profile likelihood with envelope gradients
+        (:meth:`envelope_gradient`), in the units ``scale`` from ``x0``."""
+        h = 1e-4 * scale
+
+        def fg(u):
+            val = f(u)
+            if val >= 1e300 or warm["x"] is None:
+                return 1e300, np.zeros(len(u))
+            params = {**fixed, **dict(zip(names, x0 + u * scale))}
+            g = self.envelope_gradient(effects, params, names, warm["x"], h, -val)
+            return val, -g * scale
+
+        ub = [((lo - a) / sc, (hi - a) / sc) for (lo, hi), a, sc in zip(bounds, x0, scale)]
+        u = np.zeros(len(names))
+        fun = f0 = f(u)
+        for _ in range(2):  # a restart drops a curvature model built far from the optimum
+            res = minimize(fg, u, jac=True, method="L-BFGS-B", bounds=ub,
+                           options=dict(maxiter=60, ftol=1e-3 / max(abs(f0), 1.0), gtol=1e-10))
+            if not res.fun < fun:
+                break
+            u, fun = res.x, res.fun
+        f(u)  # leave the warm start at the chosen point
+        return u, fun
+
+    def polish(self, fit: Fit, names) -> Fit:
         """``fit`` with the parameters ``names`` refined on the full likelihood, warm-started from
         its nuisance (the searches run on the line cores with cold nuisance starts; the full
-        likelihood is smooth near their optimum): Newton steps on central differences taken at
-        ~1 sigma (:func:`curvature`). Never worse than ``fit``."""
+        likelihood also sees the skirts and the noise floor, and can be far sharper: a sensor
+        rotation about z that turns a doublet's axes costs 150 on the cores and 6e4 here).
+        L-BFGS-B with envelope gradients (:meth:`envelope_gradient`), each profile warm-started from
+        the best nuisance so far. Never worse than ``fit``."""
         names = tuple(names)
         if not names:
             return fit
-        x = np.array([fit.parameters[n] for n in names])
+        x0 = np.array([fit.parameters[n] for n in names])
         bounds = [self.bounds(fit.effects, n) for n in names]
-        h = np.array([0.1 * _step(n, v, b) for n, v, b in zip(names, x, bounds)])
-        best = fit
+        scale = np.array([_step(n, v, b) for n, v, b in zip(names, x0, bounds)])
+        best = {"fit": fit}
 
-        def negll(v):
-            if any(not (lo <= vi <= hi) for vi, (lo, hi) in zip(v, bounds)):
-                return np.inf
+        def fg(u):
+            x = x0 + u * scale
+            if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
+                return 1e300, np.zeros(len(u))
+            params = {**fit.parameters, **dict(zip(names, x))}
             try:
-                return -self.profile(fit.effects, {**fit.parameters, **dict(zip(names, v))}, start=best.nuisance)[0]
+                ll, nf = self.profile(fit.effects, params, start=best["fit"].nuisance)
             except (ParameterError, np.linalg.LinAlgError):
-                return np.inf
+                return 1e300, np.zeros(len(u))
+            if ll > best["fit"].loglike:
+                best["fit"] = Fit(fit.effects, params, ll, nf, fit.n_fitted)
+            g = self.envelope_gradient(fit.effects, params, names, nf, 1e-4 * scale, ll, self.whittle)
+            return -ll, -g * scale
 
-        for _ in range(rounds):
-            H, g, h = curvature(negll, x, h, gradient=True)
-            if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g))):
-                break  # a bound within a step: keep what we have
-            try:
-                step = -np.linalg.solve(H, g) if np.all(np.linalg.eigvalsh(H) > 0) else -g / np.abs(np.diag(H))
-            except np.linalg.LinAlgError:
+        ub = [((lo - a) / sc, (hi - a) / sc) for (lo, hi), a, sc in zip(bounds, x0, scale)]
+        u = np.zeros(len(names))
+        for _ in range(2):  # a restart drops a curvature model built far from the optimum
+            before = best["fit"].loglike
+            u = np.array([(best["fit"].parameters[n] - a) / sc for n, a, sc in zip(names, x0, scale)])
+            minimize(fg, u, jac=True, method="L-BFGS-B", bounds=ub,
+                     options=dict(maxiter=80, ftol=1e-3 / max(abs(before), 1.0), gtol=1e-10))
+            if best["fit"].loglike < before + 0.01:
                 break
-            step = np.clip(step, -10 * h, 10 * h)  # no leap beyond the quadratic neighbourhood
-            new = x + step
-            f_new = negll(new)
-            if not f_new < -best.loglike:
-                break
-            params = {**fit.parameters, **dict(zip(names, new))}
-            ll, nf = self.profile(fit.effects, params, start=best.nuisance)
-            best = Fit(fit.effects, params, ll, nf, fit.n_fitted)
-            x = new
-            if np.all(np.abs(step) < 0.1 * h):
-                break
-        return best
+        return best["fit"]
 
     # -- scoring ------------------------------------------------------------------------------
     def compare(self, effects=()) -> "Comparison":

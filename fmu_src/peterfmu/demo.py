@@ -1,4 +1,5 @@
-"""The main job: build the FMUs, print the eigenfrequency tables, check the FMUs with fmpy."""
+"""The main job: build the FMUs, print the eigenfrequency tables, check the FMUs with fmpy, replay
+the paper's 1-DoF story on the bundled record (peterfmu.story)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -76,4 +77,9 @@ def run_demo(out="build") -> int:
     for r in rep.failures:
         print(f"  FAIL {r.case}: {r.quantity}: expected {r.expected:.10g}, measured {r.measured:.10g}")
     print(f"  {len(rep.rows) - len(rep.failures)} of {len(rep.rows)} rows pass; report: validation/report/report.md")
+
+    from .story import DATA, replay
+    print(f"\n== The paper's 1-DoF story on bundled data ({DATA.name}, see peterfmu.story) ==")
+    story = replay(DATA, "validation/report/story")
+    failures += sum(not ok for _, ok in story["checks"])
     return 1 if failures or rep.failures else 0

@@ -3,7 +3,8 @@
 1. Fit the baseline (the model with nuisance parameters only).
 2. Fit each candidate alone (an effect of the catalogue, or a re-estimate of one nominal parameter)
    and rank them by their error.
-3. Forward selection: add the best remaining candidate while its likelihood-ratio statistic
+3. Forward selection: add the best remaining candidate (the lowest error with the model so far,
+   each candidate refitted in its presence) while its likelihood-ratio statistic
    ``LR = 2 (l_new - l_old)`` exceeds the chi-square quantile of its number of parameters at
    ``p = 0.01 / (number of candidates)`` (Bonferroni over the candidates tried in a step). An
    effect that does not pay for its parameters is not selected.
@@ -14,9 +15,11 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 from scipy.stats import chi2
 
 from .compare import Comparison, Fit, Problem, candidate, candidates
+from .parameters import ParameterError
 
 ALPHA = 0.01
 """Family-wise false-selection probability of one forward step."""
@@ -33,6 +36,8 @@ class Step:
     lr: float = 0.0
     threshold: float = 0.0
     note: str = ""
+    unexplained: list = field(default_factory=list)
+    """Lines [Hz] this model alone still does not explain (candidates only)."""
 
     def as_dict(self):
         return {"name": self.name, "error": self.error, "parameters": self.parameters}
@@ -98,7 +103,8 @@ def hint(freq, chans, modes_hz, comparison: Comparison, model: str) -> str:
         if abs(freq - 2 * f) < 0.01 * f and "z" in chans:
             return ("z at twice a swing frequency: second-order vertical motion of the swing "
                     "(z ~ -l (theta^2 + eta^2) / 2), outside a linear model")
-    for a in modes_hz:
+    near_mode = any(abs(freq - f) < 0.005 * freq for f in modes_hz)  # then a and b would be f and ~0
+    for a in ([] if near_mode else modes_hz):
         for b in modes_hz:
             if a < b and (abs(freq - (a + b)) < 0.005 * freq or abs(freq - (b - a)) < 0.005 * freq) and freq > 0.01:
                 return f"at the sum or difference of modes {a:.4g} and {b:.4g} Hz: nonlinear mixing"
@@ -121,9 +127,16 @@ _PROBLEM = None
 def _fit_job(job):
     effects, names, fixed, score = job
     t0 = time.perf_counter()
-    fit = _PROBLEM.fit(effects, names, fixed=fixed)
-    err = _PROBLEM.evaluate(fit).error if score else float("nan")
-    return fit, err, time.perf_counter() - t0
+    try:
+        fit = _PROBLEM.fit(effects, names, fixed=fixed)
+    except (np.linalg.LinAlgError, ParameterError):
+        # the candidate's model went numerically singular (a spectral matrix lost definiteness):
+        # it counts as no improvement (_no_worse puts the reference model in its place)
+        return Fit(tuple(effects), {**(fixed or {}), **{n: np.nan for n in names}}, -np.inf), np.nan, \
+            time.perf_counter() - t0, []
+    cmp = _PROBLEM.evaluate(fit) if score else None
+    err, missing = (cmp.error, [u["frequency_hz"] for u in cmp.unexplained()]) if cmp else (float("nan"), [])
+    return fit, err, time.perf_counter() - t0, missing
 
 
 def _map_fits(pb, jobs, workers, score=True):
@@ -173,12 +186,13 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
     say(f"baseline: error {baseline.error:.4g}")
     singles = []
     jobs = [(c.effects, c.fit, None) for c in cands]
-    for c, (fit, err, secs) in zip(cands, _map_fits(pb, jobs, workers)):
+    base_missing = [u["frequency_hz"] for u in base_cmp.unexplained()]
+    for c, (fit, err, secs, missing) in zip(cands, _map_fits(pb, jobs, workers)):
         if fit.loglike < base_fit.loglike:  # the search ended below the baseline: the candidate is off
-            fit, err = _no_worse(fit, base_fit, c), baseline.error
+            fit, err, missing = _no_worse(fit, base_fit, c), baseline.error, base_missing
         singles.append((c, fit, Step(c.name, err, _fitted(fit, c.fit), fit.loglike,
                                      lr=2 * (fit.loglike - base_fit.loglike),
-                                     threshold=threshold(len(c.fit), len(cands)))))
+                                     threshold=threshold(len(c.fit), len(cands)), unexplained=missing)))
         say(f"  {c.name}: error {err:.4g}, LR {singles[-1][2].lr:.4g} ({secs:.1f} s)")
     singles.sort(key=lambda t: t[2].error)
     selected, comparisons = [], [base_cmp]
@@ -190,13 +204,18 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         if not remaining:
             break
         if step == 0:
-            trials = [(c, fit) for c, fit, _ in remaining]
+            trials = [(c, fit, st.error) for c, fit, st in remaining]
         else:
             jobs = [(tuple(dict.fromkeys(current.effects + c.effects)), c.fit, current.parameters)
                     for c, _, _ in remaining]
-            trials = [(c, _no_worse(fit, current, c))
-                      for (c, _, _), (fit, _, _) in zip(remaining, _map_fits(pb, jobs, workers, score=False))]
-        c, fit = max(trials, key=lambda t: t[1].loglike)
+            trials = []
+            for (c, _, _), (fit, err, *_) in zip(remaining, _map_fits(pb, jobs, workers)):
+                if not fit.loglike >= current.loglike:
+                    fit, err = _no_worse(fit, current, c), comparisons[-1].error
+                trials.append((c, fit, err))
+        # the best is the one with the lowest error (the documented score, over every bin); its
+        # likelihood ratio must then pay for its parameters
+        c, fit, _ = min(trials, key=lambda t: (t[2], -t[1].loglike))
         # the nuisance problem has local optima: before a likelihood ratio, give the reference model
         # the winner's nuisance as a start too (otherwise an effect at its defaults could "win")
         ll, nf = pb.profile(current.effects, current.parameters, start=fit.nuisance)
@@ -215,7 +234,8 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         cmp = pb.evaluate(fit)
         chosen.append(c)
         note = ""
-        tied = [t[0].name for t in trials if t[0] is not c and t[1].loglike > fit.loglike - 1.0]
+        tied = [t[0].name for t in trials if t[0] is not c and t[1].loglike > fit.loglike - 1.0
+                and t[2] < cmp.error + 0.01]
         if tied:
             note = "indistinguishable here from " + ", ".join(tied) + (f" ({c.degeneracy})" if c.degeneracy else "")
         selected.append(Step(c.name, cmp.error, _fitted(fit, [n for cc in chosen for n in cc.fit]), fit.loglike,
@@ -240,10 +260,11 @@ def format_diagnosis(d: Diagnosis) -> str:
            f"(resolution {d.problem.spectra.df:.3g} Hz)", "",
            f"baseline error {d.baseline.error:.4g}   (about 1: the model explains the record to its noise)", "",
            "candidates alone, best first:",
-           f"  {'name':<20}{'error':>10}{'LR':>12}{'needs':>9}  fitted"]
+           f"  {'name':<20}{'error':>10}{'LR':>12}{'needs':>9}  {'still unexplained [Hz]':<24}fitted"]
     for c in d.candidates:
         par = ", ".join(f"{k}={v:.5g}" for k, v in c.parameters.items())
-        out.append(f"  {c.name:<20}{c.error:>10.4g}{c.lr:>12.4g}{c.threshold:>9.3g}  {par}")
+        miss = " ".join(f"{f:.4g}" for f in c.unexplained) or "-"
+        out.append(f"  {c.name:<20}{c.error:>10.4g}{c.lr:>12.4g}{c.threshold:>9.3g}  {miss:<24}{par}")
     out += ["", "forward selection:"]
     if not d.selected:
         out.append("  nothing selected: no candidate pays for its parameters")

@@ -99,11 +99,28 @@ def _skew(r):
     return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
 
 
+def rotation(r):
+    """exp(-[r]x) by Rodrigues' formula: I - (sin t / t) [r]x + ((1 - cos t) / t^2) [r]x^2, t = |r|;
+    to first order I - [r]x. Exact, not linearized: a linearized frame rotation is not orthogonal,
+    and at 0.05 rad its 1e-3 gain error is visible against lines 1e7 above the noise (it made a
+    sensor rotation about z and a turned swing axis, physically the same, differ by 6e4 in
+    log-likelihood)."""
+    import numpy as np
+    K = _skew(r)
+    t2 = float(np.dot(r, r))
+    if t2 < 1e-12:  # series of sin t / t and (1 - cos t) / t^2
+        s, c = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
+    else:
+        t = np.sqrt(t2)
+        s, c = np.sin(t) / t, (1.0 - np.cos(t)) / t2
+    return np.eye(3) - s * K + c * (K @ K)
+
+
 @register
 class SensorCrosstalk(Effect):
-    """A readout frame rotated by small angles (xtalk_rx, xtalk_ry, xtalk_rz) against the inertial
-    frame (a tilted or rotated sensor housing): measured = (1 - [r]x) true, for the three
-    translations and the three rotations alike.
+    """A readout frame rotated by the rotation vector (xtalk_rx, xtalk_ry, xtalk_rz) against the
+    inertial frame (a tilted or rotated sensor housing): measured = exp(-[r]x) true (to first order
+    (1 - [r]x) true), for the three translations and the three rotations alike.
 
     Same frequencies, no splitting: it only moves lines into other channels (z sees x by
     xtalk_ry, y sees x by xtalk_rz, ...). Indistinguishable in one run from a crossbar whose arms
@@ -121,7 +138,7 @@ class SensorCrosstalk(Effect):
     def apply(self, lin, values):
         import numpy as np
         from .model import with_terms
-        mix = np.eye(3) - _skew([values[p.name] for p in self.params])
+        mix = rotation([values[p.name] for p in self.params])
         block = np.kron(np.eye(2), mix)
         return with_terms(lin, Cq=block @ lin.Cq, Cv=block @ lin.Cv)
 

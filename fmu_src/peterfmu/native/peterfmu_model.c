@@ -398,9 +398,19 @@ int pf_assemble(int model, const double *v, double *A, double *Bs, double *Cs, d
         readout(model, q, p, Cq, Bq);
     }
 #ifdef PF_xtalk_rx
-    { /* sensor_crosstalk: measured = (1 - [r]x) true, translations and rotations alike */
+    { /* sensor_crosstalk: measured = exp(-[r]x) true, translations and rotations alike (Rodrigues:
+         I - (sin t / t) [r]x + ((1 - cos t) / t^2) [r]x^2, t = |r|; peterfmu.effects.rotation) */
         double r[3] = {v[PF_xtalk_rx], v[PF_xtalk_ry], v[PF_xtalk_rz]};
-        double mix[9] = {1.0, r[2], -r[1], -r[2], 1.0, r[0], r[1], -r[0], 1.0}, t[PF_OUTPUTS * PF_MAX_COORDS];
+        double t2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2], sn, cs;
+        if (t2 < 1e-12) { sn = 1.0 - t2 / 6.0; cs = 0.5 - t2 / 24.0; }
+        else { double th = sqrt(t2); sn = sin(th) / th; cs = (1.0 - cos(th)) / t2; }
+        double K[9] = {0.0, -r[2], r[1], r[2], 0.0, -r[0], -r[1], r[0], 0.0}, mix[9], t[PF_OUTPUTS * PF_MAX_COORDS];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) {
+                double kk = 0.0;
+                for (int l = 0; l < 3; l++) kk += K[i * 3 + l] * K[l * 3 + j];
+                mix[i * 3 + j] = (i == j ? 1.0 : 0.0) - sn * K[i * 3 + j] + cs * kk;
+            }
         memcpy(t, Cq, sizeof(double) * PF_OUTPUTS * n);
         for (int blk = 0; blk < 2; blk++)
             for (int i = 0; i < 3; i++)
