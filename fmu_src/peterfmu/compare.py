@@ -210,7 +210,7 @@ class Problem:
         good = [i for sc, _, i in scored if np.isfinite(sc) and sc <= scored[0][0] + 0.5]
         if len(good) > 1:
             # the line positions cannot choose among these (e.g. a direction): the likelihood does
-            pick = [good[j] for j in np.unique(np.linspace(0, len(good) - 1, min(len(good), 27)).astype(int))]
+            pick = [good[j] for j in np.unique(np.linspace(0, len(good) - 1, min(len(good), 60)).astype(int))]
             lik = []
             for i in pick:
                 try:
@@ -356,6 +356,12 @@ class Problem:
             if not res.fun < fun:
                 break
             u, fun = res.x, res.fun
+        if not fun < f0 - 1.0:
+            # no progress: far from any optimum the cold-start profile is too rough for a line
+            # search (a misalignment on the right split circle but at the wrong azimuth); the
+            # derivative-free search copes
+            u, fun = nelder_mead(lambda v: f(v), len(names), (1.0, 0.2), xatol=1e-3, fatol=0.05,
+                                 maxfev=60 * len(names) + 20)
         f(u)  # leave the warm start at the chosen point
         return u, fun
 
@@ -426,9 +432,16 @@ def _step(name, value, bounds):
     return 1e-3 * (hi - lo)
 
 
-def curvature(f, x0, h0, max_rounds: int = 2, gradient: bool = False):
-    """Hessian of f at x0 by central differences, the steps refined to ~1 sigma of -f's curvature
-    (with ``gradient``: also the gradient from the same evaluations, and the steps used)."""
+CURVATURE_SIGMAS = 10.0
+"""Finite-difference steps of the curvature [sigma]: 10 sigma changes the log-likelihood by 50, far
+above the profile's jitter from the nuisance's local optima (a few units, which made 1-sigma steps
+overestimate the errors 14-fold in the pull test), and well within its quadratic range."""
+
+
+def curvature(f, x0, h0, max_rounds: int = 3, gradient: bool = False):
+    """Hessian of f at x0 by central differences, the steps refined to :data:`CURVATURE_SIGMAS`
+    sigma of -f's curvature (with ``gradient``: also the gradient from the same evaluations, and the
+    steps used)."""
     x0 = np.asarray(x0, float)
     h = np.asarray(h0, float).copy()
     k = len(x0)
@@ -442,7 +455,7 @@ def curvature(f, x0, h0, max_rounds: int = 2, gradient: bool = False):
             fp, fm = f(x0 + e), f(x0 - e)
             H[i, i] = (fp - 2 * f0 + fm) / h[i] ** 2
             g[i] = (fp - fm) / (2 * h[i])
-        new_h = np.where(np.diag(H) > 0, 1.0 / np.sqrt(np.abs(np.diag(H))), h * 10)
+        new_h = np.where(np.diag(H) > 0, CURVATURE_SIGMAS / np.sqrt(np.abs(np.diag(H))), h * 10)
         if np.all(np.abs(np.log(new_h / h)) < np.log(3.0)) or r == max_rounds - 1:
             break  # the off-diagonal terms below use the same steps as the diagonal ones
         h = new_h

@@ -41,8 +41,14 @@ class FitResult:
 
     def as_json(self) -> dict:
         return {"effects": list(self.effects), "error": self.error, "loglike": self.loglike,
-                "parameters": {n: {"value": self.values[n], "sigma": self.errors[n]} for n in self.names},
-                "correlation": {"names": list(self.names), "matrix": self.correlation.tolist()}}
+                "parameters": {n: {"value": self.values[n], "sigma": _finite(self.errors[n])} for n in self.names},
+                "correlation": {"names": list(self.names),
+                                "matrix": [[_finite(c) for c in row] for row in self.correlation.tolist()]}}
+
+
+def _finite(v):
+    """JSON has no NaN: a parameter held at a bound has sigma null."""
+    return float(v) if np.isfinite(v) else None
 
 
 def fit(measurement, effects=(), params=(), model="single", overrides=None, problem=None) -> FitResult:
@@ -72,12 +78,25 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, prob
         except (ParameterError, np.linalg.LinAlgError):
             return np.inf
 
-    H = curvature(negll, x0, h0)
-    try:
-        cov = np.linalg.inv(H)
-    except np.linalg.LinAlgError:
-        cov = np.full_like(H, np.inf)
+    # a parameter at a bound (a loss of zero) has no two-sided curvature: it is held there, and
+    # gets no standard error (NaN), the others theirs at it held
+    bounds = [pb.bounds(effects, n) for n in names]
+    inner = np.array([lo + 2 * h < x < hi - 2 * h for x, h, (lo, hi) in zip(x0, h0, bounds)])
+    k = len(names)
+    cov = np.full((k, k), np.nan)
+    if inner.any():
+        def negll_inner(xi):
+            x = x0.copy()
+            x[inner] = xi
+            return negll(x)
+
+        H = curvature(negll_inner, x0[inner], h0[inner])
+        try:
+            cov[np.ix_(inner, inner)] = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            cov[np.ix_(inner, inner)] = np.inf
     sig = np.sqrt(np.abs(np.diag(cov)))
-    corr = cov / np.outer(sig, sig)
+    with np.errstate(invalid="ignore"):
+        corr = cov / np.outer(sig, sig)
     return FitResult({n: float(v) for n, v in zip(names, x0)}, {n: float(s) for n, s in zip(names, sig)},
                      corr, names, best.loglike, pb.evaluate(best).error, effects)
