@@ -318,6 +318,7 @@ def cmd_synth(args) -> int:
 def cmd_bench(args) -> int:
     """Benchmarks as ratios to same-run floors (peterfmu.bench); reports, never fails on timing."""
     import json
+    from pathlib import Path
 
     from .bench import SECTIONS, bench
 
