@@ -56,6 +56,8 @@ def test_diagnose_json_schema_and_selection(doublet_csv, capsys, tmp_path):
      r"parameter aniso_eps = 2.0 \[1\] is out of range: allowed \[0, 0.5\]"),
     (["synth", "x.csv", "--fs", "0"], r"--fs 0.0: allowed a positive number"),
     (["fit", "{data}"], r"nothing to fit"),
+    (["diagnose", "{data}", "--segment", "9000"], r"segment 9000 s is 18000 samples at 2 Hz: allowed 16 samples"),
+    (["compare", "{data}", "--segment", "-1"], r"segment -1.0 s: allowed 0 \(the finest the record allows\)"),
 ])
 def test_bad_input_is_one_line_naming_the_thing(argv, match, doublet_csv, capsys):
     """A user mistake: exit 2 and one line on stderr naming the thing, its value and what is allowed."""

@@ -127,3 +127,47 @@ def test_synthetic_record_as_measurement_keeps_only_the_channels_asked(record):
     m = as_measurement(record, channels=("x", "y", "z", "eta", "phi"))
     assert tuple(m.channels) == ("x", "y", "z", "eta", "phi")
     assert m.fs == pytest.approx(25.0)
+
+
+def _record_of(duration_s, fs=2.0, segments=None):
+    from peterfmu.measurement import Measurement
+    n = int(duration_s * fs)
+    return Measurement("rec.csv", fs, 0.0, {"x": np.zeros(n)}, segments or [(0, n)])
+
+
+@pytest.mark.parametrize("model", ["single", "double"])
+def test_long_records_keep_segments_of_four_slowest_periods_or_half_an_hour(model):
+    """Welch segments (peterfmu.compare.welch_segment): a 2 h record is cut into 8 (1600 s, as
+    before the cap); a day-long one into segments of max(1800 s, 4 periods of the slowest mode:
+    2.2 mHz torsion single, ~1.4 mHz upper torsion double) so that its likelihood visits as many
+    bins as a 2 h record's; 0 gives the finest (8 segments), seconds are taken as given. Exact
+    (even sample counts)."""
+    from peterfmu.compare import MAX_SEGMENT_S, SEGMENT_PERIODS, slowest_mode_hz, welch_segment
+    from peterfmu.spectral import segment_length
+    f_slow = slowest_mode_hz(assemble(model))
+    assert 1e-3 < f_slow < 3e-3
+    assert welch_segment(_record_of(7200), f_slow) == segment_length(14400) == 3200
+    cap = max(MAX_SEGMENT_S, SEGMENT_PERIODS / f_slow) * 2.0
+    day = welch_segment(_record_of(86400), f_slow)
+    assert day == int(cap) - int(cap) % 2 and day / 2.0 >= 1800.0
+    assert welch_segment(_record_of(86400), f_slow, 0) == segment_length(172800)
+    assert welch_segment(_record_of(86400), f_slow, 3600) == 7200
+    # gaps: the longest stretch sets the finest segment
+    gappy = _record_of(86400, segments=[(0, 20000), (20010, 172800)])
+    assert welch_segment(gappy, f_slow, 0) == segment_length(152790)
+
+
+@pytest.mark.parametrize("seconds, match", [
+    (-5.0, r"segment -5.0 s: allowed 0 \(the finest the record allows\) or a length in seconds up to the "
+           r"longest stretch, 7200 s"),
+    (float("nan"), r"segment nan s: allowed 0"),
+    (9000.0, r"segment 9000 s is 18000 samples at 2 Hz: allowed 16 samples \(8 s\) up to the longest stretch, "
+             r"7200 s \(or 0 for the finest the record allows\)"),
+    (1.0, r"segment 1 s is 2 samples at 2 Hz: allowed 16 samples"),
+])
+def test_a_segment_the_record_cannot_hold_is_refused_by_name(seconds, match):
+    """--segment outside (0, longest stretch]: DataError naming the value and the allowed range."""
+    from peterfmu.compare import welch_segment
+    from peterfmu.measurement import DataError
+    with pytest.raises(DataError, match=match):
+        welch_segment(_record_of(7200), 2.2e-3, seconds)

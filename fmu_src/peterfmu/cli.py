@@ -229,7 +229,7 @@ def cmd_compare(args) -> int:
     _load_effect_files(args)
     effects = tuple(args.effect or ())
     overrides = _overrides(args, effects)
-    pb = Problem(_measurement(args), args.model, overrides)
+    pb = Problem(_measurement(args), args.model, overrides, segment_s=args.segment)
     cmp = pb.compare(effects)
     if args.report:
         from .report import write_compare_report
@@ -259,7 +259,7 @@ def cmd_diagnose(args) -> int:
 
     _load_effect_files(args)
     d = diagnose(_measurement(args), args.model, _overrides(args), names=args.candidate,
-                 progress=_progress(args), workers=args.workers)
+                 progress=_progress(args), workers=args.workers, segment_s=args.segment)
     if args.report:
         from .report import write_diagnosis_report
         path = write_diagnosis_report(d, args.report)
@@ -274,7 +274,8 @@ def cmd_fit(args) -> int:
 
     _load_effect_files(args)
     effects = tuple(args.effect or ())
-    res = fit(_measurement(args), effects, tuple(args.param or ()), args.model, _overrides(args, effects))
+    res = fit(_measurement(args), effects, tuple(args.param or ()), args.model, _overrides(args, effects),
+              segment_s=args.segment)
     if args.json:
         print(json.dumps(res.as_json()))
         return 0
@@ -389,6 +390,9 @@ def build_parser() -> argparse.ArgumentParser:
         _add_model_args(p)
         p.add_argument("--gaps", choices=("segment", "refuse"), default="segment",
                        help="NaN samples: analyse the stretches between them (default) or refuse the file")
+        p.add_argument("--segment", type=float, default=None, metavar="SECONDS",
+                       help="Welch segment length [s] (default: 1/4.5 of the record, at most 1800 s or 4 "
+                            "periods of the slowest mode; 0: the finest the record allows, 8 segments)")
         p.add_argument("--effect-file", action="append", help="a Python file defining Effect subclasses")
         if effects:
             p.add_argument("--effect", action="append", help="effect added to the model (repeatable)")

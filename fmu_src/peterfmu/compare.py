@@ -101,6 +101,58 @@ class Fit:
     n_fitted: int = 0
 
 
+MAX_SEGMENT_S = 1800.0
+"""Longest Welch segment [s] by default (or :data:`SEGMENT_PERIODS` of the model's slowest mode, if
+longer): see :func:`welch_segment`."""
+SEGMENT_PERIODS = 4.0
+
+
+def slowest_mode_hz(lin) -> float:
+    """Frequency [Hz] of the slowest oscillating mode of the linear model ``lin``."""
+    lam = np.linalg.eigvals(lin.state_space()[0])
+    return float(np.min(lam.imag[lam.imag > 0])) / (2 * np.pi)
+
+
+def welch_segment(measurement, slowest_hz: float, segment_s: float | None = None) -> int:
+    """Welch segment length [samples] for ``measurement``.
+
+    By default the longest stretch cut into 8 half-overlapping segments, but no segment longer than
+    max(:data:`MAX_SEGMENT_S`, :data:`SEGMENT_PERIODS` / ``slowest_hz``): the number of bins the
+    likelihood must visit grows with the segment (a driven line's skirt spans a fixed band in Hz),
+    so a day-long record would cost 12 times a 2 h one at full resolution, while more segments make
+    the Welch matrices better estimates. The price is frequency resolution: splittings below a few
+    bins of 1 / segment go unseen (``inertia_asymmetry`` needs ~3 h segments), so pass ``segment_s``
+    to choose: seconds, or 0 for the finest the record allows (8 segments).
+
+    Parameters
+    ----------
+    measurement : Measurement
+    slowest_hz : float
+        The model's slowest mode [Hz].
+    segment_s : float, optional
+        Segment length [s]; 0 for 8 segments of the longest stretch; None for the default.
+    """
+    from .measurement import DataError
+    from .spectral import segment_length
+    longest = max(b - a for a, b in measurement.segments)
+    full = segment_length(longest)
+    if segment_s is None:
+        cap = max(MAX_SEGMENT_S, SEGMENT_PERIODS / slowest_hz) * measurement.fs
+        return min(full, int(cap) - int(cap) % 2)
+    if not np.isfinite(segment_s) or segment_s < 0:
+        raise DataError(f"segment {segment_s!r} s: allowed 0 (the finest the record allows) or a length in "
+                        f"seconds up to the longest stretch, {longest / measurement.fs:g} s")
+    if segment_s == 0:
+        return full
+    L = int(round(segment_s * measurement.fs))
+    L -= L % 2
+    if L > longest or L < 16:
+        raise DataError(f"segment {segment_s:g} s is {L} samples at {measurement.fs:g} Hz: allowed 16 samples "
+                        f"({16 / measurement.fs:g} s) up to the longest stretch, {longest / measurement.fs:g} s "
+                        "(or 0 for the finest the record allows)")
+    return L
+
+
 SEARCH = "gradient"
 """How multi-parameter candidates are searched: "gradient" (L-BFGS-B, envelope gradients) or
 "nelder-mead"."""
@@ -118,12 +170,14 @@ class Problem:
         Fixed parameter values (``--set``, ``paper_eq1``).
     """
 
-    def __init__(self, measurement, model="single", overrides=None, nperseg=None):
+    def __init__(self, measurement, model="single", overrides=None, nperseg=None, segment_s=None):
         self.m = measurement
         self.model = model
         self.overrides = dict(overrides or {})
         self.channels = tuple(measurement.channels)
         self.index = [OUTPUTS.index(c) for c in self.channels]
+        if nperseg is None:
+            nperseg = welch_segment(measurement, slowest_mode_hz(self.linear(())), segment_s)
         self.spectra = cross_spectra(measurement.array(), measurement.fs, self.channels,
                                      segments=measurement.segments, nperseg=nperseg)
         self.lines = find_lines(self.spectra)
@@ -619,7 +673,7 @@ def _comparison(problem: Problem, fit: Fit) -> Comparison:
     return Comparison(error, by_channel, problem.lines, modes, mism, fit)
 
 
-def compare(measurement, model="single", effects=(), overrides=None) -> Comparison:
+def compare(measurement, model="single", effects=(), overrides=None, segment_s=None) -> Comparison:
     """Fit the model with ``effects`` (their parameters and the nuisance) to ``measurement`` and
-    score it (see :class:`Comparison`)."""
-    return Problem(measurement, model, overrides).compare(effects)
+    score it (see :class:`Comparison`); ``segment_s``: see :func:`welch_segment`."""
+    return Problem(measurement, model, overrides, segment_s=segment_s).compare(effects)

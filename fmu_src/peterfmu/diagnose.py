@@ -157,7 +157,7 @@ def default_workers() -> int:
 
 
 def diagnose(measurement, model="single", overrides=None, names=None, max_steps: int = 4,
-             progress=None, workers: int | None = None) -> Diagnosis:
+             progress=None, workers: int | None = None, segment_s: float | None = None) -> Diagnosis:
     """Run the diagnosis of the module docstring on ``measurement``.
 
     Parameters
@@ -174,11 +174,13 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         Called with a line of text per fit.
     workers : int, optional
         Processes for the candidate fits (default: the CPUs available).
+    segment_s : float, optional
+        Welch segment length [s] (see :func:`peterfmu.compare.welch_segment`).
     """
     say = progress or (lambda s: None)
     workers = default_workers() if workers is None else workers
     cands = [candidate(n, model) for n in names] if names else candidates(model)  # bad names fail first
-    pb = Problem(measurement, model, overrides)
+    pb = Problem(measurement, model, overrides, segment_s=segment_s)
     conv = "paper_eq1" if pb.values(()).values["paper_eq1"] else "consistent"
     base_fit = pb.fit((), ())
     base_cmp = pb.evaluate(base_fit)

@@ -51,7 +51,8 @@ def _finite(v):
     return float(v) if np.isfinite(v) else None
 
 
-def fit(measurement, effects=(), params=(), model="single", overrides=None, problem=None) -> FitResult:
+def fit(measurement, effects=(), params=(), model="single", overrides=None, problem=None,
+        segment_s=None) -> FitResult:
     """Fit the effects' parameters (and the re-estimated ``params``) to ``measurement``.
 
     Parameters
@@ -60,9 +61,11 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, prob
         Effects in the model; their fit parameters are estimated.
     params : sequence of str
         Table parameters re-estimated as well (e.g. ``kappa_t``).
+    segment_s : float, optional
+        Welch segment length [s] (see :func:`peterfmu.compare.welch_segment`).
     """
     effects = tuple(effects)
-    pb = problem or Problem(measurement, model, overrides)
+    pb = problem or Problem(measurement, model, overrides, segment_s=segment_s)
     names = tuple(dict.fromkeys([n for e in resolve(effects) for n in e.fit_names()] + list(params)))
     for n in params:
         candidate(n, model)  # a named parameter must be one the diagnosis can re-estimate
