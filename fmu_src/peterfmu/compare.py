@@ -237,15 +237,23 @@ class Problem:
         d = np.array([np.min(np.abs(f - ln.frequency_hz)) / self.spectra.df for ln in self.lines] or [0.0])
         return float(np.sum(np.minimum(d, 3.0) ** 2))
 
-    def _starts(self, effects, names, base_params, limit=2):
-        """Starting points: a grid over the searched parameters (effects' ``search`` ranges, +-30 %
-        for a re-estimate) ranked by :meth:`line_mismatch`, the defaults for the rest."""
+    def _ranges(self, effects, names, base_params):
+        """Search ranges of the parameters ``names``: the effects' ``search`` ranges, +-30 % for a
+        re-estimate of a nominal parameter."""
         effs = resolve(effects)
         search = {k: v for e in effs for k, v in e.search.items() if k in names}
         v0 = self.values(effects, base_params).values
         for n in names:
             if not any(n in e.fit_names() for e in effs):  # a re-estimate of a nominal parameter
                 search[n] = (v0[n] * 0.7, v0[n] * 1.4)
+        return search
+
+    def _starts(self, effects, names, base_params, limit=2):
+        """Starting points: a grid over the searched parameters (:meth:`_ranges`) ranked by
+        :meth:`line_mismatch`, the defaults for the rest."""
+        effs = resolve(effects)
+        search = self._ranges(effects, names, base_params)
+        v0 = self.values(effects, base_params).values
         if not search:
             return [dict(base_params)]
         readout = all(e.readout_only for e in effs) and effs
@@ -323,7 +331,9 @@ class Problem:
             lo, hi = searched[names[0]]
             scale = np.array([(hi - lo) / 120])
         best = None
-        for start in self._starts(effects, names, fixed, limit):
+        starts = self._starts(effects, names, fixed, limit)
+        rematched = False
+        for start in starts:  # (the list may grow by one: see the end of the loop)
             x0 = np.array([start.get(n, v0[n]) for n in names])
             warm = {"x": None}
 
@@ -353,6 +363,19 @@ class Problem:
                 u, fun = self._gradient_search(effects, names, fixed, x0, scale, bounds, f, warm)
             if warm["x"] is not None and (best is None or fun < best[0]):
                 best = (fun, dict(zip(names, x0 + u * scale)), warm["x"])
+            if start is starts[-1] and best is not None and not rematched:
+                # the search may leave the data's lines: an undamped line is the window's kernel,
+                # whose leakage vanishes beyond one bin when the pole sits on a bin, so the profile of
+                # a line a bin or more off the data's has holes (thousands of units deep, ~0.1 bin
+                # wide) where the model's line crosses a bin, and a search stops at their edge (an
+                # anisotropy at 0.0468 for 0.05 while the direction was still wrong). Once more from
+                # the result moved back onto the lines, the other parameters kept.
+                rematched = True
+                ranges = self._ranges(effects, names, fixed)
+                at = {**fixed, **best[1]}
+                if ranges and self.line_mismatch(effects, at) > 0.5 + min(
+                        self.line_mismatch(effects, {**fixed, **s}) for s in starts):
+                    starts.append(self._match_lines(effects, at, ranges))
         if best is None:
             raise ParameterError(f"no valid model near the defaults of {', '.join(names)}")
         params = {**fixed, **best[1]}
