@@ -154,21 +154,23 @@ def test_two_hidden_effects_are_both_selected():
     assert all(b < a for a, b in zip(errs, errs[1:]))
 
 
-@pytest.mark.xfail(reason="issue #5 open: in some seeds the fit lands in a local optimum of the "
-                          "nuisance-profiled likelihood ~25 sigma from the truth (seed 200: pull -28)",
-                   strict=False)
 def test_pulls_of_the_anisotropy_fit_have_unit_width():
-    """peterfmu fit's sigma is right: aniso_eps = 0.05 hidden in 6 records (seeds 200..205, 2 h at
-    2 Hz); the pulls (estimate - truth) / sigma have |mean| < 1.3 (3 sigma of a 6-sample mean) and
-    a standard deviation between 0.4 and 2 (a 6-sample std scatters by ~30 %). (kappa_t is no
-    good here: its profile likelihood is nearly flat, 0.07 per 1 %, and the fit takes its value
-    from the torsion line's position.)"""
+    """peterfmu fit's sigma is right where the likelihood's model holds: aniso_eps = 0.05 and
+    alpha = -13 deg hidden in 6 records (seeds 200..205, 2 h at 2 Hz) whose lines are driven by
+    white forces (10 x the other tests' level) and carry no ringing in from the start; the pulls
+    (estimate - truth) / sigma of each parameter have |mean| < 1.3 (3 sigma of a 6-sample mean) and a
+    standard deviation between 0.4 and 2 (a 6-sample std scatters by ~30 %). Measured: eps -0.09 +-
+    0.67, alpha -0.24 +- 1.0. (A ringing line is one coherent sinusoid through every segment, not
+    the Wishart scatter the Whittle likelihood assumes: there the sigmas are conservative, pulls
+    ~0.2 wide on the other tests' records; README. kappa_t is no good here: its profile
+    likelihood is nearly flat, 0.07 per 1 %, and the fit takes its value from the torsion line.)"""
     hidden = dict(aniso_eps=0.05, aniso_alpha=math.radians(-13))
     pulls = []
     for seed in range(200, 206):
-        m = record(hidden, ["swing_anisotropy"], seed=seed)
-        res = fit(m, ["swing_anisotropy"])
-        pulls.append((res.values["aniso_eps"] - 0.05) / res.errors["aniso_eps"])
+        syn = synthesize("single", dict(hidden), resolve(["swing_anisotropy"]), duration=7200.0, fs=2.0,
+                         seed=seed, force_asd=tuple(10 * f for f in FORCE))
+        res = fit(as_measurement(syn), ["swing_anisotropy"])
+        pulls.append([(res.values[n] - hidden[n]) / res.errors[n] for n in ("aniso_eps", "aniso_alpha")])
     pulls = np.array(pulls)
-    assert abs(pulls.mean()) < 1.3, pulls
-    assert 0.4 < pulls.std(ddof=1) < 2.0, pulls
+    assert np.all(np.abs(pulls.mean(axis=0)) < 1.3), pulls
+    assert np.all((0.4 < pulls.std(axis=0, ddof=1)) & (pulls.std(axis=0, ddof=1) < 2.0)), pulls

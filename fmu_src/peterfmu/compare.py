@@ -369,13 +369,19 @@ class Problem:
                 # a line a bin or more off the data's has holes (thousands of units deep, ~0.1 bin
                 # wide) where the model's line crosses a bin, and a search stops at their edge (an
                 # anisotropy at 0.0468 for 0.05 while the direction was still wrong). Once more from
-                # the result moved back onto the lines, the other parameters kept.
+                # the result moved back onto the lines, the other parameters kept (those the line
+                # positions do not care about, which the simplex on them let wander, go back).
                 rematched = True
                 ranges = self._ranges(effects, names, fixed)
                 at = {**fixed, **best[1]}
-                if ranges and self.line_mismatch(effects, at) > 0.5 + min(
+                if ranges and self.line_mismatch(effects, at) > 0.1 + min(
                         self.line_mismatch(effects, {**fixed, **s}) for s in starts):
-                    starts.append(self._match_lines(effects, at, ranges))
+                    q = self._match_lines(effects, at, ranges)
+                    for k in ranges:
+                        back = {**q, k: at[k]}
+                        if self.line_mismatch(effects, back) <= self.line_mismatch(effects, q) + 1e-3:
+                            q = back
+                    starts.append(q)
         if best is None:
             raise ParameterError(f"no valid model near the defaults of {', '.join(names)}")
         params = {**fixed, **best[1]}
@@ -513,36 +519,53 @@ CURVATURE_SIGMAS = 10.0
 """Finite-difference steps of the curvature [sigma]: 10 sigma changes the log-likelihood by 50, far
 above the profile's jitter from the nuisance's local optima (a few units, which made 1-sigma steps
 overestimate the errors 14-fold in the pull test), and well within its quadratic range."""
+CURVATURE_MIN_RISE = 2.0
+"""Least mean rise [log-likelihood units] of a curvature step (:func:`curvature`): below it the
+step measures the profile's jitter."""
 
 
-def curvature(f, x0, h0, max_rounds: int = 3, gradient: bool = False):
-    """Hessian of f at x0 by central differences, the steps refined to :data:`CURVATURE_SIGMAS`
-    sigma of -f's curvature (with ``gradient``: also the gradient from the same evaluations, and the
-    steps used)."""
+def curvature(f, x0, h0, max_rounds: int = 6):
+    """Hessian of f at x0 by finite differences, the steps refined to :data:`CURVATURE_SIGMAS`
+    sigma of -f's curvature.
+
+    Made robust to the profile likelihood's faults (its jitter of a few units, and holes where a
+    nuisance fit fell into a poor local optimum): a step whose mean rise (f(x+h) + f(x-h)) / 2 - f(x)
+    stays below :data:`CURVATURE_MIN_RISE` measures jitter and grows tenfold; a side rising more
+    than twice the other fell into a hole, and the other side alone gives the curvature; each
+    cross term is the median of its four one-quadrant estimates (exact for a quadratic)."""
     x0 = np.asarray(x0, float)
     h = np.asarray(h0, float).copy()
     k = len(x0)
     f0 = f(x0)
-    g = np.zeros(k)
     for r in range(max_rounds):
         H = np.zeros((k, k))
+        side = np.zeros((k, 2))  # f(x0 + h_i e_i), f(x0 - h_i e_i)
+        rise = np.zeros(k)
         for i in range(k):
             e = np.zeros(k)
             e[i] = h[i]
-            fp, fm = f(x0 + e), f(x0 - e)
-            H[i, i] = (fp - 2 * f0 + fm) / h[i] ** 2
-            g[i] = (fp - fm) / (2 * h[i])
-        new_h = np.where(np.diag(H) > 0, CURVATURE_SIGMAS / np.sqrt(np.abs(np.diag(H))), h * 10)
-        if np.all(np.abs(np.log(new_h / h)) < np.log(3.0)) or r == max_rounds - 1:
-            break  # the off-diagonal terms below use the same steps as the diagonal ones
+            side[i] = f(x0 + e), f(x0 - e)
+            up, down = side[i] - f0
+            lo, hi = min(up, down), max(up, down)
+            rise[i] = 0.5 * (up + down) if hi <= 2 * max(lo, 0.0) else lo
+            H[i, i] = 2 * rise[i] / h[i] ** 2
+        ok = (np.diag(H) > 0) & (rise >= CURVATURE_MIN_RISE)
+        new_h = np.where(ok, CURVATURE_SIGMAS / np.sqrt(np.abs(np.diag(H))), h * 10)
+        if (np.all(ok) and np.all(np.abs(np.log(new_h / h)) < np.log(3.0))) or r == max_rounds - 1:
+            break  # the cross terms below use the same steps as the diagonal ones
         h = new_h
     for i in range(k):
         for j in range(i + 1, k):
-            ei, ej = np.zeros(k), np.zeros(k)
-            ei[i], ej[j] = h[i], h[j]
-            H[i, j] = H[j, i] = (f(x0 + ei + ej) - f(x0 + ei - ej) - f(x0 - ei + ej) + f(x0 - ei - ej)) / (
-                4 * h[i] * h[j])
-    return (H, g, h) if gradient else H
+            est = []
+            for si in (1, -1):
+                for sj in (1, -1):
+                    x = x0.copy()
+                    x[i] += si * h[i]
+                    x[j] += sj * h[j]
+                    fi, fj = side[i, 0 if si > 0 else 1], side[j, 0 if sj > 0 else 1]
+                    est.append((f(x) - fi - fj + f0) / (si * sj * h[i] * h[j]))
+            H[i, j] = H[j, i] = float(np.median(est))
+    return H
 
 
 def nelder_mead(f, n, sizes, xatol, fatol, maxfev):
