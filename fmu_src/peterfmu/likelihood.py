@@ -278,43 +278,47 @@ class Whittle:
 
     def derivatives(self, m: Modal, ker, nf: NuisanceFit, outer=None):
         """dS_b / dx_k for x = ``nf.vector()`` (shape (npar, nb, nc, nc)): what each nuisance
-        parameter adds to the expected matrices (:meth:`expected`, term by term)."""
+        parameter adds to the expected matrices (:meth:`expected`, term by term).
+
+        Per mode every term is a kernel times one of four fixed patterns, c c^H, conj(c) c^T,
+        c c^T and its conjugate transpose, so the mode blocks are one small matrix product."""
         o1, o2, o3 = outer or self._outer(m)
         nm, nc = len(m.poles), m.vectors.shape[0]
         nb = ker.ringdown.shape[0]
-        C1, C2, C3 = (o.reshape(nm, nc, nc) for o in (o1, o2, o3))
         p, s2 = np.exp(nf.log_p), np.exp(nf.log_s2)
         members, U, Ui = self._latent(m, ker, nf)
+        npair = len(members) // 2
         solo = np.ones(nm)
         solo[members] = 0.0
         r, dr_du, dr_dv = _coherent(p, nf.phase)
+        C3h = o3.reshape(nm, nc, nc).conj().transpose(0, 2, 1).reshape(nm, -1)
+        basis = np.stack([o1, o2, o3, C3h], axis=1)                   # (nm, 4 patterns, nc*nc)
+        co = np.zeros((4, nm, nb, 4), dtype=complex)                   # log p, log s2, u, v
+        rc = ker.ringdown_cross
+        co[0, :, :, 0], co[0, :, :, 1] = (ker.ringdown * (p * solo)).T, (ker.ringdown_image * (p * solo)).T
+        co[1, :, :, 0], co[1, :, :, 1] = (ker.driven * s2).T, (ker.driven_image * s2).T
+        for kind, k in ((0, rc * r), (1, ker.cross * (m.kappa * s2)), (2, rc * dr_du), (3, rc * dr_dv)):
+            co[kind, :, :, 2], co[kind, :, :, 3] = k.T, np.conj(k).T
+        out = np.empty((4 * nm + nc + 2 * npair, nb, nc * nc), dtype=complex)
+        np.matmul(co[:2], basis[None], out=out[:2 * nm].reshape(2, nm, nb, -1))
+        np.matmul(co[2:], basis[None], out=out[2 * nm + nc:4 * nm + nc].reshape(2, nm, nb, -1))
+        out[2 * nm:2 * nm + nc] = 0.0
+        diag = np.arange(nc) * (nc + 1)
+        out[2 * nm + np.arange(nc), :, diag] = (np.exp(nf.log_noise) * self.wp)[:, None]
+        if npair:
+            def outer_cols(A, B):  # (nb, nc, k), (nb, nc, k) -> (k, nb, nc*nc): A_k B_k^H per bin
+                return (A.transpose(2, 0, 1)[..., :, None] * B.conj().transpose(2, 0, 1)[..., None, :]).reshape(
+                    A.shape[2], nb, -1)
 
-        def herm(X):
-            return X + np.conj(np.swapaxes(X, -1, -2))
-
-        def pattern(k, C):  # k (nb, nm), C (nm, nc, nc) -> (nm, nb, nc, nc)
-            return k.T[:, :, None, None] * C[:, None]
-
-        dp = (p * solo)[:, None, None, None] * (pattern(ker.ringdown, C1) + pattern(ker.ringdown_image, C2))
-        dp = dp + herm(pattern(ker.ringdown_cross * r, C3))
-        if len(members):
-            lat = (np.einsum("bim,bjm->mbij", U, U.conj()) + np.einsum("bim,bjm->mbij", Ui, Ui.conj()))
-            dp[members] += p[members][:, None, None, None] * lat
-        ds = s2[:, None, None, None] * (pattern(ker.driven, C1) + pattern(ker.driven_image, C2))
-        ds = ds + herm(pattern(ker.cross * (m.kappa * s2), C3))
-        dn = np.zeros((nc, nb, nc, nc))
-        dn[np.arange(nc), :, np.arange(nc), np.arange(nc)] = (np.exp(nf.log_noise) * self.wp)[:, None]
-        du = herm(pattern(ker.ringdown_cross * dr_du, C3))
-        dv = herm(pattern(ker.ringdown_cross * dr_dv, C3))
-        dw = np.zeros((2, len(members) // 2, nb, nc, nc), dtype=complex)
-        if len(members):
+            pm = p[members][:, None, None]
+            out[members] += pm * (outer_cols(U, U) + outer_cols(Ui, Ui))
             _, _, _, dU, dUi = self._latent(m, ker, nf, derivative=True)
-            pm = p[members]
             for t in range(2):  # chi, psi: S gains sum_k p_k (u_k u_k^H + u'_k u'_k^H)
-                X = np.einsum("bik,bjk,k->kbij", dU[t], U.conj(), pm) + np.einsum("bik,bjk,k->kbij", dUi[t], Ui.conj(), pm)
-                X = herm(X)
-                dw[t] = X[0::2] + X[1::2]
-        return np.concatenate([dp, ds, dn, du, dv, dw.reshape(-1, nb, nc, nc)])
+                X = (pm * (outer_cols(dU[t], U) + outer_cols(dUi[t], Ui))).reshape(-1, nb, nc, nc)
+                X = X + np.conj(np.swapaxes(X, -1, -2))
+                k0 = 4 * nm + nc + t * npair
+                out[k0:k0 + npair] = (X[0::2] + X[1::2]).reshape(npair, nb, -1)
+        return out.reshape(-1, nb, nc, nc)
 
     def initial(self, m: Modal, ker):
         """Starting nuisance: noise from the quiet bins, each mode's power from its tallest bin."""
