@@ -171,3 +171,33 @@ def test_a_segment_the_record_cannot_hold_is_refused_by_name(seconds, match):
     from peterfmu.measurement import DataError
     with pytest.raises(DataError, match=match):
         welch_segment(_record_of(7200), 2.2e-3, seconds)
+
+
+def test_a_start_from_a_model_with_other_modes_falls_back_to_a_cold_nuisance_fit(record):
+    """A warm start whose model had another number of modes (a mode stopped oscillating during a
+    search: the paper-eq1 story's polish crashed on it) is dropped, not broadcast: the fit equals
+    the cold one exactly."""
+    from peterfmu.likelihood import Modal
+    s = cross_spectra(record.outputs, 25.0, OUTPUTS)
+    md = modal(assemble("single"), s, list(range(6)))
+    w = Whittle(s, active_bins(s, md.freqs_hz))
+    four = w.fit_nuisance(md)
+    three = Modal(md.freqs_hz[:3], md.poles[:3], md.vectors[:, :3], md.kappa[:3])
+    assert w.fit_nuisance(three, start=four).loglike == w.fit_nuisance(three).loglike
+
+
+def test_deviance_stays_finite_and_exact_for_matrices_spanning_ten_decades():
+    """peterfmu.likelihood.deviance of a Welch matrix against an expected one whose eigenvalues span
+    1e10 (a line on a bin over the sensor noise: an LU of S^-1 P hit an exact zero pivot and the
+    story's error came out infinite) equals 2 nu (tr - log det - nc) from the eigenvalues of the
+    whitened matrix, to 1e-6 relative (the round-off of a condition number of 1e10; measured 3e-8)."""
+    rng = np.random.default_rng(4)
+    Q, _ = np.linalg.qr(rng.normal(size=(6, 6)) + 1j * rng.normal(size=(6, 6)))
+    S = (Q * np.logspace(-4, 6, 6)) @ Q.conj().T
+    A = rng.normal(size=(6, 8)) + 1j * rng.normal(size=(6, 8))
+    L = np.linalg.cholesky(S)
+    P = L @ (A @ A.conj().T / 8) @ L.conj().T
+    w = np.linalg.eigvalsh(np.linalg.solve(L, np.linalg.solve(L, P).conj().T).conj().T)
+    want = 2 * 7.0 * (np.sum(w) - np.sum(np.log(w)) - 6)
+    got = deviance(S[None], P[None], 7.0)[0]
+    assert np.isfinite(got) and got == pytest.approx(want, rel=1e-6)

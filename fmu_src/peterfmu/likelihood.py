@@ -337,6 +337,8 @@ class Whittle:
         ker = self.kernels(m)
         ip, _, inoise = self.initial(m, ker)
         npair = self.pairs(m).shape[1]
+        if start is not None and len(start.log_p) != len(m.poles):
+            start = None  # a start from a model with other modes (one stopped oscillating): cold
         if start is None:  # cold: the modes against the quiet-bin noise first, then everything
             x = self.zero(m, ip, ip - 14.0, inoise if noise is None else noise)
             if noise is None:
@@ -477,8 +479,10 @@ def deviance(S, P, nu: float):
     nc = S.shape[-1]
     X = np.linalg.solve(S, P)
     tr = np.einsum("bii->b", X).real
-    sign, logdet = np.linalg.slogdet(X)
-    return 2.0 * nu * (tr - logdet.real - nc)
+    # log det(S^-1 P) = log det P - log det S: an LU of the product itself can hit an exact zero
+    # pivot when S spans ten decades (a line on a bin: the error came out infinite)
+    logdet = np.linalg.slogdet(P)[1] - np.linalg.slogdet(S)[1]
+    return 2.0 * nu * (tr - logdet - nc)
 
 
 def noise_floor(spectra: Spectra, quantile: float = 0.1) -> np.ndarray:
