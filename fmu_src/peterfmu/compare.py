@@ -168,16 +168,17 @@ class Problem:
     model : {"single", "double"}
     overrides : dict
         Fixed parameter values (``--set``, ``paper_eq1``).
+    segment_s : float, optional
+        Welch segment length [s] (see :func:`welch_segment`).
     """
 
-    def __init__(self, measurement, model="single", overrides=None, nperseg=None, segment_s=None):
+    def __init__(self, measurement, model="single", overrides=None, segment_s=None):
         self.m = measurement
         self.model = model
         self.overrides = dict(overrides or {})
         self.channels = tuple(measurement.channels)
         self.index = [OUTPUTS.index(c) for c in self.channels]
-        if nperseg is None:
-            nperseg = welch_segment(measurement, slowest_mode_hz(self.linear(())), segment_s)
+        nperseg = welch_segment(measurement, slowest_mode_hz(self.linear(())), segment_s)
         self.spectra = cross_spectra(measurement.array(), measurement.fs, self.channels,
                                      segments=measurement.segments, nperseg=nperseg)
         self.lines = find_lines(self.spectra)
