@@ -93,11 +93,7 @@ HIDDEN = [
      ["misalignment", "swing_anisotropy", "sensor_crosstalk", "damping"]),
     ("damping", dict(loss_swing=0.01), {}, ["damping", "swing_anisotropy", "kappa_t", "l0"]),
     pytest.param("sensor_crosstalk", dict(xtalk_rx=0.02, xtalk_ry=-0.01), {},
-                 ["sensor_crosstalk", "lever_coupling", "misalignment", "damping"],
-                 marks=pytest.mark.xfail(strict=False, reason=(
-                     "issue #5 open: selected first and the error halves, but the fitted z-axis tilt "
-                     "is 10 % off (-0.0110, -0.0195 for -0.0100, -0.0200): the fit drifts along the "
-                     "rotation-about-z symmetry of an isotropic pendulum"))),
+                 ["sensor_crosstalk", "lever_coupling", "misalignment", "damping"]),
     ("lever_coupling", dict(lever_kx=5.0, lever_ky=-3.0), {},
      ["lever_coupling", "sensor_crosstalk", "misalignment", "damping"]),
 ]
@@ -107,12 +103,16 @@ moves (a Q = 100 swing: baseline error 1.1), so only the selection and the fit a
 "What is there, and what is not yet")."""
 
 
-def _sensor_z_axis(values):
-    """Where the sensor frame's z axis points (x, y components): what a tilt of the sensor changes
-    and a rotation about z does not (with an isotropic pendulum, excitation and sensor noise a
-    rotation about z is a symmetry, so xtalk_rz and with it the split of (rx, ry) are not fixed)."""
+def _vertical_seen_by_sensor(values):
+    """The inertial vertical as the rotated sensor reads it, (x, y) of exp(-[r]x) e_z: what a tilt
+    of the sensor changes and the record fixes. With an isotropic pendulum, excitation and sensor
+    noise, turning the pendulum about the inertial z is a symmetry, so the readout exp(-[r]x) and
+    exp(-[r]x) R_z(gamma) explain a record alike: (rx, ry, rz) are fixed only up to that family,
+    the sensor's own z axis (a row of the matrix) turns with gamma, this column does not. (Checking
+    the row instead made this case look 10 % off while the fit was right to 4e-5: an xfail until
+    2026-12-15.)"""
     from peterfmu.effects import rotation
-    return rotation(np.array([values.get(f"xtalk_r{a}", 0.0) for a in "xyz"]))[2, :2]
+    return rotation(np.array([values.get(f"xtalk_r{a}", 0.0) for a in "xyz"]))[:2, 2]
 
 
 @pytest.mark.parametrize("effect, hidden, overrides, names", HIDDEN,
@@ -122,7 +122,8 @@ def test_each_hidden_effect_is_selected_first_halves_the_error_and_is_fitted_rig
     """The effect hidden in a 2 h, 2 Hz record: the ideal model fails (error > 2), the effect is
     selected first, the error falls by at least half, and each fitted parameter is within 4 sigma
     of the truth (sigma from peterfmu fit's curvature; 4 sigma: a 1e-4 false alarm per parameter).
-    sensor_crosstalk: the sensor's z-axis tilt (the combination the record fixes) within 1 %."""
+    sensor_crosstalk: the vertical as the sensor reads it (the combination the record fixes, see
+    _vertical_seen_by_sensor) within 1 %."""
     m = record({**hidden, **overrides}, [effect] if effect != "misalignment" else [], seed=21)
     d = diagnose(m, overrides=overrides, names=names, workers=2)
     assert d.selected and d.selected[0].name == effect
@@ -130,7 +131,7 @@ def test_each_hidden_effect_is_selected_first_halves_the_error_and_is_fitted_rig
         assert d.baseline.error > 2.0
         assert d.selected[0].error < 0.5 * d.baseline.error
     if effect == "sensor_crosstalk":
-        got, want = _sensor_z_axis(d.selected[0].parameters), _sensor_z_axis(hidden)
+        got, want = _vertical_seen_by_sensor(d.selected[0].parameters), _vertical_seen_by_sensor(hidden)
         assert np.max(np.abs(got - want)) < 0.01 * np.max(np.abs(want)), (got, want)
         return
     res = fit(m, [effect], overrides=overrides)

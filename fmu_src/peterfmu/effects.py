@@ -134,6 +134,8 @@ class SensorCrosstalk(Effect):
                          "effect default: off") for a in "xyz")
     search = {f"xtalk_r{a}": (-0.05, 0.05) for a in "xyz"}
     readout_only = True
+    degeneracy = ("with an isotropic pendulum only the vertical as the sensor reads it, exp(-[r]x) e_z, is "
+                  "fixed: (rx, ry, rz) are one of a family turned about z")
 
     def apply(self, lin, values):
         import numpy as np

@@ -17,7 +17,7 @@ independent information only (the LTPDA frequency-domain likelihood, Whittle 195
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize
@@ -49,12 +49,16 @@ class Modal:
     kappa : ndarray, shape (m,)
         E[e^2] / E|e|^2 of each mode's innovation from white forces and torques (|kappa| = 1 for an
         undamped mode: every input reaches it with the same phase).
+    cache : dict
+        What the likelihood derives from these alone (the mode pairs, the channel patterns), kept
+        with them: a nuisance fit evaluates the likelihood of one Modal hundreds of times.
     """
 
     freqs_hz: np.ndarray
     poles: np.ndarray
     vectors: np.ndarray
     kappa: np.ndarray
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
 
 
 def modal(lin, spectra: Spectra, channel_index) -> Modal:
@@ -161,7 +165,12 @@ class Whittle:
     def pairs(self, m: Modal) -> np.ndarray:
         """Index pairs (2, npairs) of modes closer than :data:`PAIR_BINS` bins, whose carried-in
         amplitudes get a correlation: the closest pairs first, each mode in one pair at most."""
-        f = m.freqs_hz
+        key = ("pairs", self.s.df)
+        if key not in m.cache:
+            m.cache[key] = self._pairs(m.freqs_hz)
+        return m.cache[key]
+
+    def _pairs(self, f):
         i, j = np.triu_indices(len(f), 1)
         gap = np.abs(f[i] - f[j])
         used, out = set(), []
@@ -180,10 +189,12 @@ class Whittle:
     @staticmethod
     def _outer(m: Modal):
         """Flattened channel patterns (m, nc*nc): c c^H, conj(c) c^T and c c^T of each mode."""
-        c = m.vectors.T
-        return (np.einsum("mi,mj->mij", c, c.conj()).reshape(len(c), -1),
-                np.einsum("mi,mj->mij", c.conj(), c).reshape(len(c), -1),
-                np.einsum("mi,mj->mij", c, c).reshape(len(c), -1))
+        if "outer" not in m.cache:
+            c = m.vectors.T
+            m.cache["outer"] = (np.einsum("mi,mj->mij", c, c.conj()).reshape(len(c), -1),
+                                np.einsum("mi,mj->mij", c.conj(), c).reshape(len(c), -1),
+                                np.einsum("mi,mj->mij", c, c).reshape(len(c), -1))
+        return m.cache["outer"]
 
     def expected(self, m: Modal, ker, nf: NuisanceFit, outer=None):
         """Expected Welch matrices S_b at the bins of ``ker`` under the nuisance ``nf``: per mode,
@@ -217,7 +228,10 @@ class Whittle:
         cos chi) (see :class:`NuisanceFit`), so u = v_1 D_i c_i + v_2 D_j c_j. With ``derivative``
         also d/dchi and d/dpsi of U and Ui (each (2, nb, nc, 2 npairs))."""
         lo, hi = self.pairs(m)
-        members = np.ravel(np.column_stack([lo, hi])).astype(int)
+        key = ("members", self.s.df)
+        if key not in m.cache:
+            m.cache[key] = np.ravel(np.column_stack([lo, hi])).astype(int)
+        members = m.cache[key]
         if not len(members):
             return (members, None, None) + ((None, None) if derivative else ())
         chi, psi = nf.pair
@@ -291,8 +305,10 @@ class Whittle:
         solo = np.ones(nm)
         solo[members] = 0.0
         r, dr_du, dr_dv = _coherent(p, nf.phase)
-        C3h = o3.reshape(nm, nc, nc).conj().transpose(0, 2, 1).reshape(nm, -1)
-        basis = np.stack([o1, o2, o3, C3h], axis=1)                   # (nm, 4 patterns, nc*nc)
+        if "basis" not in m.cache:
+            C3h = o3.reshape(nm, nc, nc).conj().transpose(0, 2, 1).reshape(nm, -1)
+            m.cache["basis"] = np.stack([o1, o2, o3, C3h], axis=1)    # (nm, 4 patterns, nc*nc)
+        basis = m.cache["basis"]
         co = np.zeros((4, nm, nb, 4), dtype=complex)                   # log p, log s2, u, v
         rc = ker.ringdown_cross
         co[0, :, :, 0], co[0, :, :, 1] = (ker.ringdown * (p * solo)).T, (ker.ringdown_image * (p * solo)).T
