@@ -201,3 +201,59 @@ def test_deviance_stays_finite_and_exact_for_matrices_spanning_ten_decades():
     want = 2 * 7.0 * (np.sum(w) - np.sum(np.log(w)) - 6)
     got = deviance(S[None], P[None], 7.0)[0]
     assert np.isfinite(got) and got == pytest.approx(want, rel=1e-6)
+
+
+def test_a_mode_above_the_nyquist_frequency_is_matched_where_its_alias_stands():
+    """The 8.46 Hz bounce sampled at 2 Hz stands at |8.4613 - 4 * 2| = 0.4613 Hz (a sampled sinusoid
+    is its alias). A record with the bounce ringing (delta_start = 10 nm) is explained by the ideal
+    model: no mismatch at the alias (it had been reported as a "missing line", the modes being
+    matched at 8.46 Hz), and the mode table gives both frequencies. apparent_hz exact to 1e-12."""
+    from peterfmu.compare import compare
+    from peterfmu.spectral import apparent_hz
+    assert apparent_hz(8.4613, 2.0) == pytest.approx(0.4613, abs=1e-12)
+    assert apparent_hz(1.7, 2.0) == pytest.approx(0.3, abs=1e-12)
+    assert apparent_hz(0.57, 2.0) == pytest.approx(0.57, abs=1e-12)
+    syn = synthesize("single", dict(delta_start=1e-8, phi_start=2e-4, theta_start=3e-5), duration=7200.0,
+                     fs=2.0, seed=5, force_asd=(3e-11, 3e-11, 1e-12, 1e-14, 1e-14, 1e-14))
+    cmp = compare(as_measurement(syn))
+    bounce = max(cmp.modes, key=lambda m: m["frequency_hz"])
+    assert bounce["frequency_hz"] == pytest.approx(8.4613, abs=1e-3)
+    assert bounce["apparent_hz"] == pytest.approx(bounce["frequency_hz"] - 8.0, abs=1e-12)
+    assert "z" in bounce["channels"]
+    assert any(abs(ln.frequency_hz - bounce["apparent_hz"]) < 2e-3 and "z" in ln.channels for ln in cmp.lines)
+    assert cmp.mismatches == [], [m.as_dict() for m in cmp.mismatches]
+    assert cmp.error < 1.3
+
+
+def test_a_record_sampled_below_the_swing_keeps_each_mode_on_its_alias():
+    """At 1 Hz the 0.5705 Hz swing stands at 1 - 0.5705 = 0.4295 Hz, reached through its mirror
+    pole. A default 2 h record (peterfmu synth's excitation) is explained by the ideal model with
+    every line on its mode's alias and no mismatch. Before 2026-12-15 this crashed (LinAlgError):
+    the cold start read the swing's power off the kernel of its far pole (1e-10 of the line's) and
+    gave it 1e16 of the record."""
+    from peterfmu.compare import compare
+    cmp = compare(as_measurement(synthesize("single", {}, (), duration=7200.0, fs=1.0, seed=4)))
+    seen = sorted(m["apparent_hz"] for m in cmp.modes)
+    assert seen[1] == pytest.approx(1.0 - 0.5705204, abs=1e-6) and seen[3] == pytest.approx(8.4613197 - 8, abs=1e-6)
+    for ln in cmp.lines:
+        assert min(abs(ln.frequency_hz - f) for f in seen) < 3 / 1600.0, ln
+    assert len(cmp.lines) == 3 and cmp.mismatches == [] and cmp.error < 1.3
+
+
+def test_a_numerical_failure_is_reported_by_the_cli_without_a_traceback(tmp_path, capsys, monkeypatch):
+    """Should the likelihood ever lose definiteness, the shell user gets one line naming the
+    command and what to report, exit status 1, no traceback."""
+    import numpy.linalg
+    from peterfmu import compare as compare_module
+    from peterfmu.cli import main
+    from peterfmu.synth import synthesize as synth
+    synth(duration=600.0, fs=2.0, seed=1).to_csv(tmp_path / "r.csv")
+
+    def broken(*args, **kwargs):
+        raise numpy.linalg.LinAlgError("Matrix is not positive definite")
+    monkeypatch.setattr(compare_module.Problem, "__init__", broken)
+    monkeypatch.delenv("PETERFMU_TRACEBACK", raising=False)
+    assert main(["compare", str(tmp_path / "r.csv")]) == 1
+    err = capsys.readouterr().err
+    assert "peterfmu compare: error: numerical failure (Matrix is not positive definite)" in err
+    assert "Traceback" not in err

@@ -15,6 +15,8 @@ import sys
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import numpy as np  # noqa: E402 (after the BLAS settings above)
+
 from .parameters import ParameterError, Values, parse_assignment, table
 
 EXIT_USAGE = 2
@@ -428,9 +430,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fs", type=float, default=25.0, help="sample rate [Hz]")
     p.add_argument("--channels", nargs="+", help="channels written (default all six)")
     p.add_argument("--force-asd", type=float, nargs=6, metavar="ASD",
-                   help="white force/torque noise on F_x F_y F_z tau_x tau_y tau_z [N or N m per sqrt(Hz)]")
+                   help="white force/torque noise on F_x F_y F_z tau_x tau_y tau_z [N or N m per sqrt(Hz)] "
+                        "(default: peterfmu.synth.DEFAULT_FORCE_ASD, 3e-10 3e-10 3e-9 1e-13 1e-13 1e-13)")
     p.add_argument("--sensor-asd", type=float, nargs=6, metavar="ASD",
-                   help="white sensor noise on x y z theta eta phi [m or rad per sqrt(Hz)]")
+                   help="white sensor noise on x y z theta eta phi [m or rad per sqrt(Hz)] "
+                        "(default: peterfmu.synth.DEFAULT_SENSOR_ASD, 1e-9 1e-9 1e-9 1e-8 1e-8 1e-8)")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("bench", help="speed of the FMUs, the diagnosis and the readers against same-run floors")
@@ -455,8 +459,14 @@ def main(argv=None) -> int:
     except (ParameterError, UserError, FileNotFoundError, DataError) as err:
         print(f"peterfmu {args.command}: error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except np.linalg.LinAlgError as err:  # not the user's mistake: ours, said without a traceback
+        print(f"peterfmu {args.command}: error: numerical failure ({err}) in the model's matrices or the "
+              "likelihood; please report it with the record and the command (PETERFMU_TRACEBACK=1 shows "
+              "where)", file=sys.stderr)
+        if os.environ.get("PETERFMU_TRACEBACK"):
+            raise
+        return 1
     except BrokenPipeError:  # output piped into head & co.
-        import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
 

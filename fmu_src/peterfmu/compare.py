@@ -615,7 +615,9 @@ class Comparison:
     lines : list of Line
         Lines of the data.
     modes : list of dict
-        The fitted model's modes: frequency [Hz], channels where its predicted line stands out.
+        The fitted model's modes: frequency [Hz], where its line stands in the sampled record
+        (``apparent_hz``: folded into [0, fs / 2], the same below the Nyquist frequency), channels
+        where its predicted line stands out.
     mismatches : list of Mismatch
     fit : Fit
     """
@@ -709,14 +711,14 @@ def _comparison(problem: Problem, fit: Fit) -> Comparison:
             mism.append(Mismatch("too narrow", ln.frequency_hz, list(ln.channels),
                                  f"model line {w_m * s.df:.3g} Hz wide, data {w_d * s.df:.3g} Hz"))
     modes = []
-    for f, c in zip(md.freqs_hz, md.vectors.T):
+    for f, f_phys in zip(md.freqs_hz, md.physical_hz):
         k = int(round(f / s.df)) - s.first_bin
         if 0 <= k < len(s.freqs):
             cont = local_continuum(diag_m, k)
             chans = [ch for ch, r in zip(problem.channels, diag_m[k] / np.maximum(cont, 1e-300)) if r > 10]
         else:
             chans = []
-        modes.append({"frequency_hz": float(f), "channels": chans})
+        modes.append({"frequency_hz": float(f_phys), "apparent_hz": float(f), "channels": chans})
     return Comparison(error, by_channel, problem.lines, modes, mism, fit)
 
 

@@ -20,6 +20,7 @@ from scipy.stats import chi2
 
 from .compare import Comparison, Fit, Problem, candidate, candidates
 from .parameters import ParameterError
+from .spectral import apparent_hz
 
 ALPHA = 0.01
 """Family-wise false-selection probability of one forward step."""
@@ -96,17 +97,23 @@ def threshold(k: int, n_candidates: int) -> float:
     return float(chi2.isf(ALPHA / max(n_candidates, 1), k))
 
 
-def hint(freq, chans, modes_hz, comparison: Comparison, model: str) -> str:
-    """A physical hint for a line the model does not explain."""
+def hint(freq, chans, modes_hz, comparison: Comparison, model: str, fs: float = np.inf) -> str:
+    """A physical hint for a line the model does not explain (``modes_hz``: the modes' physical
+    frequencies; ``freq`` and the combinations are compared where they stand in a record sampled
+    at ``fs``, i.e. aliased above fs / 2)."""
+    def seen(f):
+        return float(apparent_hz(f, fs)) if np.isfinite(fs) else f
+
     swing = [f for f in modes_hz if 0.1 < f < 2.0]
     for f in swing:
-        if abs(freq - 2 * f) < 0.01 * f and "z" in chans:
+        if abs(freq - seen(2 * f)) < 0.01 * f and "z" in chans:
             return ("z at twice a swing frequency: second-order vertical motion of the swing "
                     "(z ~ -l (theta^2 + eta^2) / 2), outside a linear model")
-    near_mode = any(abs(freq - f) < 0.005 * freq for f in modes_hz)  # then a and b would be f and ~0
+    near_mode = any(abs(freq - seen(f)) < 0.005 * freq for f in modes_hz)  # then a and b would be f and ~0
     for a in ([] if near_mode else modes_hz):
         for b in modes_hz:
-            if a < b and (abs(freq - (a + b)) < 0.005 * freq or abs(freq - (b - a)) < 0.005 * freq) and freq > 0.01:
+            if a < b and (abs(freq - seen(a + b)) < 0.005 * freq or abs(freq - seen(b - a)) < 0.005 * freq) \
+                    and freq > 0.01:
                 return f"at the sum or difference of modes {a:.4g} and {b:.4g} Hz: nonlinear mixing"
     kinds = {mm.kind for mm in comparison.mismatches if abs(mm.frequency_hz - freq) < 1e-9}
     if "too broad" in kinds:
@@ -249,7 +256,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
     modes_hz = [m["frequency_hz"] for m in final.modes]
     unexplained = []
     for u in final.unexplained():
-        u["hint"] = hint(u["frequency_hz"], u["channels"], modes_hz, final, model)
+        u["hint"] = hint(u["frequency_hz"], u["channels"], modes_hz, final, model, pb.spectra.fs)
         unexplained.append(u)
     return Diagnosis(model, conv, baseline, [t[2] for t in singles], selected, unexplained, comparisons, pb)
 

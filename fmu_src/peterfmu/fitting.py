@@ -22,7 +22,8 @@ class FitResult:
     Attributes
     ----------
     values, errors : dict
-        Estimate and 1-sigma standard error per parameter [its unit].
+        Estimate and 1-sigma standard error per parameter [its unit]; the error is NaN for a
+        parameter held at a bound and inf for one the record does not constrain (a flat profile).
     correlation : ndarray, shape (k, k)
         Correlation matrix in the order of ``names``.
     names : tuple of str
@@ -47,7 +48,8 @@ class FitResult:
 
 
 def _finite(v):
-    """JSON has no NaN: a parameter held at a bound has sigma null."""
+    """JSON has no NaN or inf: a parameter held at a bound (NaN) or not constrained by the record (inf)
+    has sigma null."""
     return float(v) if np.isfinite(v) else None
 
 
@@ -93,11 +95,24 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, prob
             x[inner] = xi
             return negll(x)
 
-        H = curvature(negll_inner, x0[inner], h0[inner])
-        try:
-            cov[np.ix_(inner, inner)] = np.linalg.inv(H)
-        except np.linalg.LinAlgError:
-            cov[np.ix_(inner, inner)] = np.inf
+        with np.errstate(divide="ignore", invalid="ignore"):  # a flat parameter's steps reach inf
+            H = curvature(negll_inner, x0[inner], h0[inner])
+        # a parameter the record does not constrain (a bounce loss with no bounce line: its profile
+        # stays flat until the growing steps leave the bounds) has no curvature: sigma inf, and the
+        # others get theirs with it held (its inf differences would spoil every cross term)
+        flat = ~(np.isfinite(np.diag(H)) & (np.diag(H) > 0))
+        if flat.any():
+            idx = np.flatnonzero(inner)
+            for i in idx[flat]:
+                cov[i, i] = np.inf
+            inner[idx[flat]] = False
+            if inner.any():
+                H = curvature(negll_inner, x0[inner], h0[inner])
+        if inner.any():
+            try:
+                cov[np.ix_(inner, inner)] = np.linalg.inv(H)
+            except np.linalg.LinAlgError:
+                cov[np.ix_(inner, inner)] = np.inf
     sig = np.sqrt(np.abs(np.diag(cov)))
     with np.errstate(invalid="ignore"):
         corr = cov / np.outer(sig, sig)

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.special import digamma
 
-from .spectral import Spectra, mode_kernels
+from .spectral import Spectra, apparent_hz, mode_kernels
 
 BIN_CORRELATION = 1.0 + 2.0 * (4.0 / 9.0 + 1.0 / 36.0)
 """Variance inflation of sums over neighbouring Hann bins (see the module docstring)."""
@@ -41,7 +41,9 @@ class Modal:
     Attributes
     ----------
     freqs_hz : ndarray, shape (m,)
-        Mode frequencies [Hz] (positive imaginary parts of the poles / 2 pi).
+        Where each mode's line appears in the sampled record [Hz]: its frequency folded into
+        [0, fs / 2] (:func:`peterfmu.spectral.apparent_hz`; a bounce at 8.46 Hz sampled at 4 Hz
+        stands at 0.46 Hz). Lines, bins and pairs are matched on these.
     poles : ndarray, shape (m,)
         Discrete-time poles exp(lambda / fs).
     vectors : ndarray, shape (nc, m)
@@ -49,6 +51,8 @@ class Modal:
     kappa : ndarray, shape (m,)
         E[e^2] / E|e|^2 of each mode's innovation from white forces and torques (|kappa| = 1 for an
         undamped mode: every input reaches it with the same phase).
+    physical_hz : ndarray, shape (m,)
+        Mode frequencies [Hz] (positive imaginary parts of the continuous poles / 2 pi).
     cache : dict
         What the likelihood derives from these alone (the mode pairs, the channel patterns), kept
         with them: a nuisance fit evaluates the likelihood of one Modal hundreds of times.
@@ -58,6 +62,7 @@ class Modal:
     poles: np.ndarray
     vectors: np.ndarray
     kappa: np.ndarray
+    physical_hz: np.ndarray = None
     cache: dict = field(default_factory=dict, repr=False, compare=False)
 
 
@@ -73,7 +78,15 @@ def modal(lin, spectra: Spectra, channel_index) -> Modal:
     c = (C[channel_index] @ V) / spectra.scale[:, None]
     norm = np.linalg.norm(c, axis=0)
     c = c / np.where(norm > 0, norm, 1.0)
-    return Modal(lam.imag / (2 * np.pi), np.exp(lam / spectra.fs), c, kappa)
+    f = lam.imag / (2 * np.pi)
+    mu = np.exp(lam / spectra.fs)
+    # a mode between fs/2 and fs (mod fs) stands in the record at the alias of its mirror pole: it
+    # is carried by that pole (conjugate pole, readout and kappa; the pair is the same, and so is
+    # S), so that each mode's own kernel is the one at its line (the cold starts read a mode's power
+    # off it: from the mirror's tiny kernel they took 1e16 and S lost definiteness, 12 h at 1 Hz)
+    flip = np.angle(mu) < 0
+    mu, c, kappa = np.where(flip, mu.conj(), mu), np.where(flip, c.conj(), c), np.where(flip, kappa.conj(), kappa)
+    return Modal(apparent_hz(f, spectra.fs), mu, c, kappa, f)
 
 
 PAIR_BINS = 8.0

@@ -58,7 +58,9 @@ def _lines_table(comparison):
         out.append(f"| {ln.frequency_hz:.7g} | {ln.sigma_hz:.2g} | {ln.fwhm_hz:.3g} | {', '.join(ln.channels)} |")
     out += ["", "| model mode [Hz] | channels where it stands out |", "|---|---|"]
     for m in comparison.modes:
-        out.append(f"| {m['frequency_hz']:.7g} | {', '.join(m['channels']) or '(not excited)'} |")
+        seen = m.get("apparent_hz", m["frequency_hz"])
+        at = f" (seen at {seen:.7g}, aliased)" if abs(seen - m["frequency_hz"]) > 1e-9 * m["frequency_hz"] else ""
+        out.append(f"| {m['frequency_hz']:.7g}{at} | {', '.join(m['channels']) or '(not excited)'} |")
     out += [""]
     if comparison.mismatches:
         out += ["| mismatch | at [Hz] | channels | detail |", "|---|---|---|---|"]

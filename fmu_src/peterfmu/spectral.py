@@ -83,6 +83,12 @@ class Spectra:
         return 2.0 * self.P[:, k, k].real * self.scale[k] ** 2 / (self.fs * self.window_power)
 
 
+def apparent_hz(f, fs: float):
+    """Where a line at ``f`` [Hz] stands in a record sampled at ``fs`` [Hz]: folded into [0, fs / 2]
+    (a sampled sinusoid above the Nyquist frequency is indistinguishable from its alias)."""
+    return np.abs((np.asarray(f, float) + fs / 2.0) % fs - fs / 2.0)
+
+
 def segment_length(n_samples: int, min_segments: int = 8) -> int:
     """Longest even segment length giving ``min_segments`` Welch segments at 50 % overlap."""
     L = int(2 * n_samples / (min_segments + 1))
