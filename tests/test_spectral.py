@@ -257,3 +257,18 @@ def test_a_numerical_failure_is_reported_by_the_cli_without_a_traceback(tmp_path
     err = capsys.readouterr().err
     assert "peterfmu compare: error: numerical failure (Matrix is not positive definite)" in err
     assert "Traceback" not in err
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue #5 open: a sample's innovation is the force integrated over the sample through e^(lambda u), "
+    "so the mode-mirror coherence is kappa sin(omega T) / (omega T), not kappa (0.01 for this folded "
+    "bounce); with that discount this case passes (1.08), but at 2 Hz it turns the swing's to 0.55 "
+    "and flips two diagnosis tests (the true model's likelihood does not care, the wrong models' "
+    "moves by ~700), so it is not in yet"))
+def test_a_folded_bounce_skirt_is_explained_by_the_true_model():
+    """A 6 h, 1 Hz record with only a vertical force (the 8.46 Hz bounce folded eight times, its
+    skirt over the whole band): the true model's z error in 0.1-1 Hz should be within 1.3 of the
+    ideal 1. Measured 1.74 (README, "What is there, and what is not yet")."""
+    from peterfmu.compare import compare
+    syn = synthesize("single", {}, (), duration=21600.0, fs=1.0, seed=4, force_asd=(0, 0, 3e-9, 1e-13, 1e-13, 1e-13))
+    assert compare(as_measurement(syn)).by_channel["z"]["0.1-1 Hz"] < 1.3

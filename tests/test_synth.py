@@ -56,3 +56,14 @@ def test_synth_help_states_the_default_noise_levels():
     for name, levels in (("DEFAULT_FORCE_ASD", DEFAULT_FORCE_ASD), ("DEFAULT_SENSOR_ASD", DEFAULT_SENSOR_ASD)):
         quoted = re.search(name + r", ([-+.e0-9 ]+)\)", text)
         assert quoted and [float(v) for v in quoted.group(1).split()] == list(levels), (name, text)
+
+
+def test_a_force_set_to_zero_is_simulated_not_refused():
+    """--force-asd with zeros (no force on z, no torques) makes the process noise semidefinite; the
+    record is still made, and with no vertical force and the TM at rest z carries sensor noise
+    only: its standard deviation is the sensor's, 1e-9 m/sqrt(Hz) * sqrt(fs / 2), within 5 %
+    (7200 samples)."""
+    rec = synthesize(duration=3600.0, fs=2.0, seed=2, force_asd=(3e-10, 3e-10, 0.0, 0.0, 0.0, 0.0))
+    z = rec.outputs[:, OUTPUTS.index("z")]
+    assert np.all(np.isfinite(rec.outputs))
+    assert np.std(z) == pytest.approx(DEFAULT_SENSOR_ASD[2] * np.sqrt(2.0 / 2.0), rel=0.05)

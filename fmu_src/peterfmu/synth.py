@@ -83,7 +83,13 @@ def synthesize(model="single", overrides=None, effects=(), duration=7200.0, fs=2
     phi, _ = zoh(A, B, T)
     W = np.diag(np.asarray(force_asd, float) ** 2 / 2.0)
     Q = process_noise(A, B, W, T)
-    L = cholesky(Q, lower=True)  # Q is positive definite: the noise reaches every coordinate
+    try:
+        L = cholesky(Q, lower=True)  # definite when the noise reaches every coordinate
+    except np.linalg.LinAlgError:
+        # a force or torque set to zero leaves Q semidefinite: its symmetric square root instead
+        # (only then, so that the records of every other setting stay the same draw for draw)
+        w, U = np.linalg.eigh(Q)
+        L = U * np.sqrt(np.clip(w, 0.0, None))
     rng = np.random.default_rng(seed)
     n = int(round(duration * fs))
     kicks = rng.standard_normal((n, A.shape[0])) @ L.T
