@@ -99,15 +99,14 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, prob
             H = curvature(negll_inner, x0[inner], h0[inner])
         # a parameter the record does not constrain (a bounce loss with no bounce line: its profile
         # stays flat until the growing steps leave the bounds) has no curvature: sigma inf, and the
-        # others get theirs with it held (its inf differences would spoil every cross term)
+        # others get theirs with it held: their rows of H (each diagonal probe moves one parameter,
+        # each cross term two) never involve it, only its own inf differences are dropped
         flat = ~(np.isfinite(np.diag(H)) & (np.diag(H) > 0))
         if flat.any():
             idx = np.flatnonzero(inner)
-            for i in idx[flat]:
-                cov[i, i] = np.inf
+            cov[idx[flat], idx[flat]] = np.inf
             inner[idx[flat]] = False
-            if inner.any():
-                H = curvature(negll_inner, x0[inner], h0[inner])
+            H = H[np.ix_(~flat, ~flat)]
         if inner.any():
             try:
                 cov[np.ix_(inner, inner)] = np.linalg.inv(H)
