@@ -272,3 +272,35 @@ def test_a_folded_bounce_skirt_is_explained_by_the_true_model():
     from peterfmu.compare import compare
     syn = synthesize("single", {}, (), duration=21600.0, fs=1.0, seed=4, force_asd=(0, 0, 3e-9, 1e-13, 1e-13, 1e-13))
     assert compare(as_measurement(syn)).by_channel["z"]["0.1-1 Hz"] < 1.3
+
+
+@pytest.mark.parametrize("fs", [4.0, 25.0])
+def test_nuisance_scoring_reaches_a_wrong_models_optimum_on_its_own(fs):
+    """The ideal model fitted to a record of an anisotropic swing (eps 0.05: a doublet it cannot
+    make) is the everyday case of a diagnosis. Fisher scoring must reach the nuisance optimum by
+    itself: within fewer than SCORING_STEPS steps, and L-BFGS-B started from its result gains less
+    than 0.05 (the likelihood ratios that select effects are compared to ~1). Before the phases the
+    record cannot see were held, scoring ran all 30 steps here at both rates (and on the 2 h, 25 Hz
+    benchmark record stopped 0.24 below the optimum that it now reaches in 7)."""
+    from scipy.optimize import minimize
+
+    from peterfmu import likelihood
+    from peterfmu.effects import resolve
+    start = dict(theta_start=3e-5, eta_start=-2e-5, phi_start=2e-4, delta_start=1e-8, aniso_eps=0.05,
+                 aniso_alpha=-0.2)
+    rec = synthesize("single", start, resolve(["swing_anisotropy"]), duration=7200, fs=fs, seed=3,
+                     force_asd=(3e-11, 3e-11, 1e-12, 1e-14, 1e-14, 1e-14))
+    s = cross_spectra(rec.outputs, fs, OUTPUTS)
+    md = modal(assemble("single"), s, list(range(6)))
+    w = Whittle(s, active_bins(s, md.freqs_hz))
+    ker = w.kernels(md)
+    x0 = w.zero(md, *w.initial(md, ker))
+    fit = w._fit(md, ker, x0, 1e-3, fixed_noise=False)
+    assert w.iterations < likelihood.SCORING_STEPS
+
+    def f(v):
+        ll, g = w.loglike(md, ker, fit.with_vector(v), grad=True)
+        return -ll, -g
+
+    res = minimize(f, fit.vector(), jac=True, method="L-BFGS-B", options=dict(maxiter=500, gtol=1e-12))
+    assert -res.fun - fit.loglike < 0.05

@@ -28,6 +28,13 @@ from .spectral import Spectra, apparent_hz, mode_kernels
 BIN_CORRELATION = 1.0 + 2.0 * (4.0 / 9.0 + 1.0 / 36.0)
 """Variance inflation of sums over neighbouring Hann bins (see the module docstring)."""
 TRACE = False
+UNSEEN = 1e-6
+"""Least Fisher information of a phase or pair angle (per unit^2) for a scoring step to move it: a
+mode whose mirror pole is far away has a coherent phase the record cannot see, and the step of a
+round-off gradient over a round-off information threw it from bound to bound, holding the
+Levenberg-Marquardt damping at 10 for every other parameter (30 steps, linear convergence)."""
+NULL_EIGENVALUE = 1e-8
+"""Eigenvalues of the unit-diagonal Fisher matrix below this are directions the record does not see."""
 SCORING_STEPS = 30
 """Fisher-scoring steps of a nuisance fit before L-BFGS-B takes over (:meth:`Whittle._fit`)."""
 LOG_FLOOR = -60.0
@@ -440,17 +447,19 @@ class Whittle:
         lam = 1e-3
         for self.iterations in range(1, SCORING_STEPS + 1):
             # parameters held at a bound by their gradient, or that the data do not see, stay put
-            k = free & ~(((z <= zlo) & (g < 0)) | ((z >= zhi) & (g > 0))) & (np.diag(F) > 0)
+            k = free & ~(((z <= zlo) & (g < 0)) | ((z >= zhi) & (g > 0))) & (np.diag(F) > np.where(lin, 0.0, UNSEEN))
             Fk = F[np.ix_(k, k)]
             d = np.sqrt(np.diag(Fk))
             A = Fk / np.outer(d, d)  # unit diagonal: the damping acts alike on every parameter
+            # directions the record does not see (the phase of a coherent fraction at saturation, a
+            # mode's phase where its mirror pole is far away: rank-deficient blocks of A) take no
+            # step: their Fisher step is round-off over round-off and threw the phases bound to bound
+            w, V = np.linalg.eigh(A)
+            seen = w > NULL_EIGENVALUE
+            gv = (V.T @ (g[k] / d))[seen]
             step = np.zeros_like(z)
             while lam < 1e12:
-                try:
-                    step[k] = np.linalg.solve(A + (lam + 1e-10) * np.eye(len(d)), g[k] / d) / d
-                except np.linalg.LinAlgError:
-                    lam *= 10.0
-                    continue
+                step[k] = (V[:, seen] @ (gv / (w[seen] + lam))) / d
                 trial = np.clip(z + step, zlo, zhi)
                 ll_t = value(to_x(trial))
                 if ll_t > ll:
