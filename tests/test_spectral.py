@@ -259,16 +259,12 @@ def test_a_numerical_failure_is_reported_by_the_cli_without_a_traceback(tmp_path
     assert "Traceback" not in err
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue #5 open: a sample's innovation is the force integrated over the sample through e^(lambda u), "
-    "so the mode-mirror coherence is kappa sin(omega T) / (omega T), not kappa (0.01 for this folded "
-    "bounce); with that discount this case passes (1.08), but at 2 Hz it turns the swing's to 0.55 "
-    "and flips two diagnosis tests (the true model's likelihood does not care, the wrong models' "
-    "moves by ~700), so it is not in yet"))
 def test_a_folded_bounce_skirt_is_explained_by_the_true_model():
     """A 6 h, 1 Hz record with only a vertical force (the 8.46 Hz bounce folded eight times, its
-    skirt over the whole band): the true model's z error in 0.1-1 Hz should be within 1.3 of the
-    ideal 1. Measured 1.74 (README, "What is there, and what is not yet")."""
+    mirror's skirt over the whole band): the true model's z error in 0.1-1 Hz is within 1.3 of the
+    ideal 1 (Wishart scatter of 6 h of bins). It was 1.74 while the model took a mode's innovation
+    coherence with its mirror pole's as kappa: over one sample the white force is integrated through
+    exp(lambda u), which discounts it by exp(i omega T) sin(omega T) / (omega T) (0.01 here)."""
     from peterfmu.compare import compare
     syn = synthesize("single", {}, (), duration=21600.0, fs=1.0, seed=4, force_asd=(0, 0, 3e-9, 1e-13, 1e-13, 1e-13))
     assert compare(as_measurement(syn)).by_channel["z"]["0.1-1 Hz"] < 1.3
@@ -304,3 +300,17 @@ def test_nuisance_scoring_reaches_a_wrong_models_optimum_on_its_own(fs):
 
     res = minimize(f, fit.vector(), jac=True, method="L-BFGS-B", options=dict(maxiter=500, gtol=1e-12))
     assert -res.fun - fit.loglike < 0.05
+
+
+def test_sample_averaged_innovation_coherence_is_the_integral_of_the_mode_over_one_sample():
+    """E[e^2] / E|e|^2 of e = int_0^T exp(lambda u) dW (Van Loan's discretisation, which synth uses):
+    exp(i omega T) sin(omega T) / (omega T) for an undamped mode, 1 as omega T -> 0, and the ratio of
+    the two exponential integrals for a damped one, against a 20 000-point quadrature to 1e-6."""
+    from peterfmu.likelihood import sample_coherence
+    w, T = 2 * np.pi * 0.56, 0.5
+    assert sample_coherence(np.array([1j * w]), 1 / T)[0] == pytest.approx(np.exp(1j * w * T) * np.sin(w * T) / (w * T))
+    assert sample_coherence(np.array([1e-7j]), 25.0)[0] == pytest.approx(1.0)
+    lam = -0.3 + 1j * w
+    u = (np.arange(20000) + 0.5) * T / 20000
+    want = np.sum(np.exp(2 * lam * u)) / np.sum(np.exp(2 * lam.real * u))
+    assert abs(sample_coherence(np.array([lam]), 1 / T)[0] - want) < 1e-6

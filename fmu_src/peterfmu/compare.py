@@ -196,6 +196,7 @@ class Problem:
         nf = self.whittle.fit_nuisance(base, start=self.core.fit_nuisance(base, noise=self.noise, tol=1e-2))
         self._start = nf
         self.noise = nf.log_noise
+        self._core_profiles = {}  # (effects, parameters) -> cold line-core nuisance fit (see profile)
 
     # -- models -------------------------------------------------------------------------------
     def values(self, effects, params=None) -> Values:
@@ -211,13 +212,19 @@ class Problem:
     def profile(self, effects, params=None, start=None, core=False):
         """Log-likelihood maximised over the nuisance, and the nuisance fit (``core``: on the line
         cores with the sensor noise held, for searches)."""
-        md = self.modal(effects, params)
         if core:  # cold starts: the nuisance has local optima, a warm start would make the search path-dependent
-            nf = self.core.fit_nuisance(md, start=None, noise=self.noise, tol=1e-2)
+            # so the result depends on the model alone, and the searches ask for the same point again
+            # (a start ranked in _starts, then the first point of its search; the point a search chose)
+            key = (tuple(e.name for e in resolve(effects)), tuple(sorted((params or {}).items())))
+            if key not in self._core_profiles:
+                self._core_profiles[key] = self.core.fit_nuisance(self.modal(effects, params), start=None,
+                                                                  noise=self.noise, tol=1e-2)
+            nf = self._core_profiles[key]
         else:
+            md = self.modal(effects, params)
             # the full fit from this model's own line-core fit: the full nuisance problem has local
             # optima a cold start falls into
-            start = start if start is not None else self.core.fit_nuisance(md, noise=self.noise, tol=1e-2)
+            start = start if start is not None else self.profile(effects, params, core=True)[1]
             nf = self.whittle.fit_nuisance(md, start=start)
         return nf.loglike, nf
 

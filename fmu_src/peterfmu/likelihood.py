@@ -82,6 +82,10 @@ def modal(lin, spectra: Spectra, channel_index) -> Modal:
     drive = np.linalg.solve(V, B / np.abs(B).max(axis=0))[keep]  # modal innovation per unit input
     kappa = np.sum(drive ** 2, axis=1) / np.sum(np.abs(drive) ** 2, axis=1)
     lam, V = lam[keep], V[:, keep]
+    # the innovation over one sample is the force integrated through exp(lambda u): its coherence
+    # with the mirror pole's is discounted (at 1 Hz the folded bounce's, to 0.01; the skirt of its
+    # mirror covers the band and the true model's z error in 0.1-1 Hz was 1.74)
+    kappa = kappa * sample_coherence(lam, spectra.fs)
     c = (C[channel_index] @ V) / spectra.scale[:, None]
     norm = np.linalg.norm(c, axis=0)
     c = c / np.where(norm > 0, norm, 1.0)
@@ -94,6 +98,21 @@ def modal(lin, spectra: Spectra, channel_index) -> Modal:
     flip = np.angle(mu) < 0
     mu, c, kappa = np.where(flip, mu.conj(), mu), np.where(flip, c.conj(), c), np.where(flip, kappa.conj(), kappa)
     return Modal(apparent_hz(f, spectra.fs), mu, c, kappa, f)
+
+
+def _integral(a, T):
+    """int_0^T exp(a u) du for complex a (T where a T vanishes)."""
+    a = np.asarray(a, complex)
+    small = np.abs(a * T) < 1e-8
+    return np.where(small, T * (1 + a * T / 2), np.expm1(np.where(small, 1.0, a * T)) / np.where(small, 1.0, a))
+
+
+def sample_coherence(lam, fs):
+    """Factor on kappa from a white force integrated over one sample T = 1 / fs: a mode's innovation
+    is e = int_0^T exp(lambda u) b dW, so E[e^2] / E|e|^2 = kappa int exp(2 lambda u) du /
+    int exp(2 Re(lambda) u) du (for an undamped mode exp(i omega T) sin(omega T) / (omega T))."""
+    T = 1.0 / fs
+    return _integral(2 * np.asarray(lam), T) / _integral(2 * np.asarray(lam).real, T).real
 
 
 PAIR_BINS = 8.0
