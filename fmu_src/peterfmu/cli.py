@@ -161,8 +161,6 @@ def cmd_cosim(args) -> int:
     """Run the closed-loop SSP with fmpy and/or libcosim; compare with each other and with theory."""
     from pathlib import Path
 
-    import numpy as np
-
     from .cosim import closed_loop_reference, run_fmpy, run_libcosim
 
     ssp = Path(args.ssp)
