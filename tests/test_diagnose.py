@@ -175,3 +175,35 @@ def test_pulls_of_the_anisotropy_fit_have_unit_width():
     pulls = np.array(pulls)
     assert np.all(np.abs(pulls.mean(axis=0)) < 1.3), pulls
     assert np.all((0.4 < pulls.std(axis=0, ddof=1)) & (pulls.std(axis=0, ddof=1) < 2.0)), pulls
+
+
+def test_a_tie_of_an_exactly_degenerate_pair_names_the_usual_suspect():
+    """kappa_t and I33 fix the torsion line only through sqrt(kappa_t / I33) (compare.EXACTLY_DEGENERATE):
+    their fits tie to round-off, and the diagnosis names kappa_t (a fibre constant is the less well
+    known of the two) unless I33 is better by more than TIE_LOGLIKE; order otherwise kept."""
+    from types import SimpleNamespace as NS
+
+    from peterfmu.diagnose import TIE_LOGLIKE, prefer
+
+    def row(name, ll):
+        return (NS(name=name), NS(loglike=ll))
+
+    tie = [row("I33", 100.0), row("damping", 99.9), row("kappa_t", 100.0 - 0.5 * TIE_LOGLIKE)]
+    assert [t[0].name for t in prefer(tie)] == ["kappa_t", "I33", "damping"]
+    clear = [row("I33", 100.0), row("kappa_t", 100.0 - 2 * TIE_LOGLIKE)]
+    assert [t[0].name for t in prefer(clear)] == ["I33", "kappa_t"]
+    assert [t[0].name for t in prefer(list(reversed(tie)))] == ["kappa_t", "damping", "I33"]
+
+
+def test_a_stiffer_torsion_fibre_is_named_kappa_t_and_fitted_right():
+    """kappa_t 10.8 % above the table (7.5e-9 N m/rad; the torsion line 5.3 % higher, 0.2 bins in
+    2 h): kappa_t is selected first, with I33 named as indistinguishable, and its fit is within 4
+    sigma of the truth with sigma under 5 % (sigma from peterfmu fit's curvature; measured 7.485e-9
+    +- 0.21e-9)."""
+    m = record({"kappa_t": 7.5e-9}, seed=21)
+    d = diagnose(m, names=["I33", "kappa_t", "l0", "damping"], workers=2)
+    assert d.selected and d.selected[0].name == "kappa_t", [(s.name, s.lr) for s in d.selected]
+    assert "I33" in d.selected[0].note
+    res = fit(m, params=["kappa_t"])
+    assert abs(res.values["kappa_t"] - 7.5e-9) < 4 * res.errors["kappa_t"], (res.values, res.errors)
+    assert res.errors["kappa_t"] < 0.05 * 7.5e-9, res.errors

@@ -30,6 +30,11 @@ REESTIMATES = {
     "double": ("kappa_t", "kappa_b", "l0", "l1", "l_c", "I33", "m", "a_kappa_t", "a_l0", "a_m"),
 }
 """Nominal parameters offered as re-estimate candidates (each named by the parameter itself)."""
+EXACTLY_DEGENERATE = (("kappa_t", "I33"), ("kappa_b", "m"))
+"""Re-estimates one record cannot tell apart at all (the torsion line is sqrt(kappa_t / I33), the
+bounce sqrt(kappa_b / m)), the usual suspect first: a fibre constant is known to a few per cent at
+best (the seed paper's own kappa_b is off), a mass and a moment of inertia come from a balance and
+a drawing. Where their fits tie, the diagnosis names the first (:func:`peterfmu.diagnose.prefer`)."""
 REESTIMATE_DEGENERACY = {
     "kappa_t": "the torsion line fixes kappa_t / I33 only (an added torsional stiffness, e.g. electrostatic, "
                "is the same as a larger kappa_t in one run)",

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import chi2
 
-from .compare import Comparison, Fit, Problem, candidate, candidates
+from .compare import EXACTLY_DEGENERATE, Comparison, Fit, Problem, candidate, candidates
 from .parameters import ParameterError
 from .spectral import apparent_hz
 
@@ -90,6 +90,25 @@ def _default(name, fit):
             if p.name == name:
                 return p.default
     return PARAMETERS[name].default if PARAMETERS[name].default is not None else fit.parameters[name]
+
+
+TIE_LOGLIKE = 1.0
+"""Log-likelihood difference below which two fits of an exactly degenerate pair count as a tie."""
+
+
+def prefer(ranked):
+    """``ranked`` (tuples of a Candidate, its Fit, ...; best first) with each member of an exactly
+    degenerate pair (:data:`peterfmu.compare.EXACTLY_DEGENERATE`) that ties with its partner
+    placed before it if it is the usual suspect: which of the two a record "prefers" is the
+    search's round-off, so the choice is stated instead (the step's note names the other)."""
+    out = list(ranked)
+    for first, second in EXACTLY_DEGENERATE:
+        names = [t[0].name for t in out]
+        if first in names and second in names:
+            i, j = names.index(second), names.index(first)
+            if i < j and out[j][1].loglike > out[i][1].loglike - TIE_LOGLIKE:
+                out.insert(i, out.pop(j))
+    return out
 
 
 def threshold(k: int, n_candidates: int) -> float:
@@ -203,7 +222,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
                                      lr=2 * (fit.loglike - base_fit.loglike),
                                      threshold=threshold(len(c.fit), len(cands)), unexplained=missing)))
         say(f"  {c.name}: error {err:.4g}, LR {singles[-1][2].lr:.4g} ({secs:.1f} s)")
-    singles.sort(key=lambda t: t[2].error)
+    singles = prefer(sorted(singles, key=lambda t: t[2].error))
     selected, comparisons = [], [base_cmp]
     current, chosen = base_fit, []
     # later steps try every candidate not yet selected: an effect may pay only once another is in
@@ -224,7 +243,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
                 trials.append((c, fit, err))
         # the best is the one with the lowest error (the documented score, over every bin); its
         # likelihood ratio must then pay for its parameters
-        c, fit, _ = min(trials, key=lambda t: (t[2], -t[1].loglike))
+        c, fit, _ = prefer(sorted(trials, key=lambda t: (t[2], -t[1].loglike)))[0]
         # the nuisance problem has local optima: before a likelihood ratio, give the reference model
         # the winner's nuisance as a start too (otherwise an effect at its defaults could "win")
         ll, nf = pb.profile(current.effects, current.parameters, start=fit.nuisance)
@@ -246,7 +265,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         tied = [t[0].name for t in trials if t[0] is not c and t[1].loglike > fit.loglike - 1.0
                 and t[2] < cmp.error + 0.01]
         if tied:
-            note = "indistinguishable here from " + ", ".join(tied) + (f" ({c.degeneracy})" if c.degeneracy else "")
+            note = "indistinguishable here from " + ", ".join(tied) + (f": {c.degeneracy}" if c.degeneracy else "")
         selected.append(Step(c.name, cmp.error, _fitted(fit, [n for cc in chosen for n in cc.fit]), fit.loglike,
                              lr, thr, note))
         comparisons.append(cmp)

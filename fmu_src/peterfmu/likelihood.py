@@ -299,10 +299,11 @@ class Whittle:
         (Uc, Uic), (Up, Uip) = build(dchi, False), build(dpsi, False)
         return members, U, Ui, (Uc, Up), (Uic, Uip)
 
-    def loglike(self, m: Modal, ker, nf: NuisanceFit, grad=False, outer=None, fisher=False):
+    def loglike(self, m: Modal, ker, nf: NuisanceFit, grad=False, outer=None, fisher=False, rows=None):
         """Log-likelihood; with ``grad`` also its gradient in ``nf.vector()`` (the log powers, log
         noise, phase, pair); with ``fisher`` also the Fisher information in the same parameters,
-        F_kl = (nu / c) sum_b Re tr(S^-1 dS_k S^-1 dS_l) (plus the noise-only bins' share)."""
+        F_kl = (nu / c) sum_b Re tr(S^-1 dS_k S^-1 dS_l) (plus the noise-only bins' share), on the
+        parameters ``rows`` (bool mask; default all) and zero elsewhere (a held sensor noise needs none)."""
         outer = outer or self._outer(m)
         S = self.expected(m, ker, nf, outer)
         L = np.linalg.cholesky(S)
@@ -317,16 +318,20 @@ class Whittle:
         nb, nc = S.shape[0], S.shape[1]
         dS = self.derivatives(m, ker, nf, outer)
         G = Sinv - Sinv @ self.P @ Sinv  # d(logdet + tr(S^-1 P)) / dS: d = tr(G dS)
-        g = -self.weight * np.einsum("bij,kbji->k", G, dS).real
+        # tr(G dS_k) for every k as one matrix-vector product (an einsum over k, b, i, j took 7 x as long)
+        g = -self.weight * (dS.reshape(len(dS), -1) @ G.transpose(0, 2, 1).reshape(-1)).real
         nm = len(m.poles)
         k_noise = slice(2 * nm, 2 * nm + nc)
         g[k_noise] -= self.weight * (self.n_rest - self.rest_diag / noise)
         if not fisher:
             return ll, g
-        J = Sinv[None] @ dS
+        rows = np.ones(len(dS), bool) if rows is None else np.asarray(rows, bool)
+        J = Sinv[None] @ dS[rows]
         Jf = J.reshape(len(J), -1)
-        F = self.weight * (Jf @ J.transpose(0, 1, 3, 2).reshape(len(J), -1).T).real
-        F[k_noise, k_noise] += self.weight * self.n_rest * np.eye(nc)
+        F = np.zeros((len(dS), len(dS)))
+        F[np.ix_(rows, rows)] = self.weight * (Jf @ J.transpose(0, 1, 3, 2).reshape(len(J), -1).T).real
+        noise_rows = np.flatnonzero(rows[k_noise]) + 2 * nm
+        F[noise_rows, noise_rows] += self.weight * self.n_rest
         return ll, g, F
 
     def derivatives(self, m: Modal, ker, nf: NuisanceFit, outer=None):
@@ -457,7 +462,7 @@ class Whittle:
             return np.where(lin, np.log(np.maximum(z, 1e-300)), z)
 
         def scored(x):
-            ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True)
+            ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True, rows=free)
             jac = np.where(lin, np.exp(x), 1.0)  # dz/dx
             return ll, g / jac, F / np.outer(jac, jac)
 
