@@ -299,13 +299,10 @@ class Whittle:
         (Uc, Uic), (Up, Uip) = build(dchi, False), build(dpsi, False)
         return members, U, Ui, (Uc, Up), (Uic, Uip)
 
-    def loglike(self, m: Modal, ker, nf: NuisanceFit, grad=False, outer=None, fisher=False, rows=None):
-        """Log-likelihood; with ``grad`` also its gradient in ``nf.vector()`` (the log powers, log
-        noise, phase, pair); with ``fisher`` also the Fisher information in the same parameters,
-        F_kl = (nu / c) sum_b Re tr(S^-1 dS_k S^-1 dS_l) (plus the noise-only bins' share), on the
-        parameters ``rows`` (bool mask; default all) and zero elsewhere (a held sensor noise needs none)."""
-        outer = outer or self._outer(m)
-        S = self.expected(m, ker, nf, outer)
+    def parts(self, m: Modal, ker, nf: NuisanceFit, outer=None):
+        """Log-likelihood with the expected matrices S and their inverses it was computed from
+        (for :meth:`loglike`'s ``parts``)."""
+        S = self.expected(m, ker, nf, outer or self._outer(m))
         L = np.linalg.cholesky(S)
         logdet = 2.0 * np.sum(np.log(np.abs(np.einsum("bii->bi", L))), axis=1)
         Sinv = np.linalg.inv(S)
@@ -313,13 +310,27 @@ class Whittle:
         noise = np.exp(nf.log_noise) * self.wp
         ll = -self.weight * (np.sum(logdet + quad)
                              + self.n_rest * np.sum(np.log(noise)) + np.sum(self.rest_diag / noise))
+        return ll, S, Sinv
+
+    def loglike(self, m: Modal, ker, nf: NuisanceFit, grad=False, outer=None, fisher=False, rows=None,
+                parts=None):
+        """Log-likelihood; with ``grad`` also its gradient in ``nf.vector()`` (the log powers, log
+        noise, phase, pair); with ``fisher`` also the Fisher information in the same parameters,
+        F_kl = (nu / c) sum_b Re tr(S^-1 dS_k S^-1 dS_l) (plus the noise-only bins' share), on the
+        parameters ``rows`` (bool mask; default all) and zero elsewhere (a held sensor noise needs none).
+        ``parts``: :meth:`parts` at this ``nf`` already computed (a scoring step's accepted trial)."""
+        outer = outer or self._outer(m)
+        ll, S, Sinv = parts or self.parts(m, ker, nf, outer)
         if not (grad or fisher):
             return ll
+        noise = np.exp(nf.log_noise) * self.wp
         nb, nc = S.shape[0], S.shape[1]
         dS = self.derivatives(m, ker, nf, outer)
         G = Sinv - Sinv @ self.P @ Sinv  # d(logdet + tr(S^-1 P)) / dS: d = tr(G dS)
-        # tr(G dS_k) for every k as one matrix-vector product (an einsum over k, b, i, j took 7 x as long)
-        g = -self.weight * (dS.reshape(len(dS), -1) @ G.transpose(0, 2, 1).reshape(-1)).real
+        # (a matrix-vector product is 7 x faster but sums in another order: at a cold start, where S
+        # spans 13 decades, the gradient of a faint mode is round-off either way, and the fits then
+        # end elsewhere within their tolerance, 0.08 lower on the benchmark record's line cores)
+        g = -self.weight * np.einsum("bij,kbji->k", G, dS).real
         nm = len(m.poles)
         k_noise = slice(2 * nm, 2 * nm + nc)
         g[k_noise] -= self.weight * (self.n_rest - self.rest_diag / noise)
@@ -446,9 +457,12 @@ class Whittle:
         hi = np.r_[top_p, top_s, [80.0] * nc, [50.0] * (2 * nm), [50.0] * x0.pair.size]
         x = np.clip(x, lo, hi)
 
+        last = {}  # the last trial's S and S^-1: an accepted trial is where the next Fisher step starts
+
         def value(v):
             try:
-                return self.loglike(m, ker, x0.with_vector(v), outer=outer)
+                last["x"], last["parts"] = v, self.parts(m, ker, x0.with_vector(v), outer)
+                return last["parts"][0]
             except np.linalg.LinAlgError:  # a trial step so extreme that S lost definiteness by round-off
                 return -np.inf
 
@@ -462,7 +476,8 @@ class Whittle:
             return np.where(lin, np.log(np.maximum(z, 1e-300)), z)
 
         def scored(x):
-            ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True, rows=free)
+            parts = last["parts"] if "x" in last and np.array_equal(last["x"], x) else None
+            ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True, rows=free, parts=parts)
             jac = np.where(lin, np.exp(x), 1.0)  # dz/dx
             return ll, g / jac, F / np.outer(jac, jac)
 
