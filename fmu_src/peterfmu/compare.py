@@ -401,14 +401,16 @@ class Problem:
         ll, nf = self.profile(effects, params, start=best[2])
         return Fit(effects, params, ll, nf, len(names))
 
-    def envelope_gradient(self, effects, params, names, nf, h, ll0, whittle=None):
+    def envelope_gradient(self, effects, params, names, nf, h, ll0, whittle=None, curvature=False):
         """Gradient of the line-core profile log-likelihood in the parameters ``names`` at
         ``params``, whose nuisance optimum is ``nf``: by the envelope theorem it is the partial
         derivative at the nuisance held, here by central differences of steps ``h`` (one-sided at a
         bound). Costs 2 k likelihood evaluations instead of 2 k nuisance fits. ``whittle``: the full
-        likelihood instead of the line cores."""
+        likelihood instead of the line cores. With ``curvature`` also the second differences at
+        the nuisance held (nan at a bound): the curvature of the profile is at most that."""
         w = whittle or self.core
         g = np.zeros(len(names))
+        c = np.full(len(names), np.nan)
         npair = nf.pair.shape[1]
         for i, n in enumerate(names):
             vals = []
@@ -424,34 +426,54 @@ class Problem:
             up, down = vals
             if up is not None and down is not None:
                 g[i] = (up - down) / (2 * h[i])
+                c[i] = (up + down - 2 * ll0) / h[i] ** 2
             elif up is not None:
                 g[i] = (up - ll0) / h[i]
             elif down is not None:
                 g[i] = (ll0 - down) / h[i]
-        return g
+        return (g, c) if curvature else g
 
     def _gradient_search(self, effects, names, fixed, x0, scale, bounds, f, warm):
         """L-BFGS-B on the line-core profile likelihood with envelope gradients
-        (:meth:`envelope_gradient`), in the units ``scale`` from ``x0``."""
+        (:meth:`envelope_gradient`), in the units ``scale`` from ``x0`` (``f`` takes those units),
+        each shrunk to one unit of curvature where the profile is far sharper than that at ``x0``."""
         h = 1e-4 * scale
+        fun = f0 = f(np.zeros(len(names)))
+        # precondition: a sensor tilt of 1e-6 rad puts the swing into z, so the profile is 1e8 times
+        # sharper in xtalk_rx than in xtalk_rz per unit, L-BFGS-B's first curvature model came from
+        # rx and it crawled in rz (gain < 1; Nelder-Mead then found the 1000 it missed). A direction
+        # whose profile drops by more than PRECONDITION_RISE at PRECONDITION_STEP units either side
+        # (2 cold fits; the curvature at the nuisance held is no guide, the nuisance absorbs a
+        # sensor rotation about z) is shrunk to one unit of curvature.
+        shrink = np.ones(len(names))
+        if f0 < 1e300:
+            for i in range(len(names)):
+                e = np.zeros(len(names))
+                e[i] = PRECONDITION_STEP
+                up, down = f(e), f(-e)
+                rise = 0.5 * (up + down) - f0
+                if up < 1e300 and down < 1e300 and rise > PRECONDITION_RISE:
+                    shrink[i] = PRECONDITION_STEP / np.sqrt(2.0 * rise)
+            f(np.zeros(len(names)))  # (cached) the warm start back at x0
 
-        def fg(u):
+        def fg(v):
+            u = v * shrink
             val = f(u)
             if val >= 1e300 or warm["x"] is None:
                 return 1e300, np.zeros(len(u))
             params = {**fixed, **dict(zip(names, x0 + u * scale))}
             g = self.envelope_gradient(effects, params, names, warm["x"], h, -val)
-            return val, -g * scale
+            return val, -g * scale * shrink
 
-        ub = [((lo - a) / sc, (hi - a) / sc) for (lo, hi), a, sc in zip(bounds, x0, scale)]
-        u = np.zeros(len(names))
-        fun = f0 = f(u)
+        ub = [((lo - a) / (sc * sh), (hi - a) / (sc * sh)) for (lo, hi), a, sc, sh in zip(bounds, x0, scale, shrink)]
+        v = np.zeros(len(names))
         for _ in range(2):  # a restart drops a curvature model built far from the optimum
-            res = minimize(fg, u, jac=True, method="L-BFGS-B", bounds=ub,
+            res = minimize(fg, v, jac=True, method="L-BFGS-B", bounds=ub,
                            options=dict(maxiter=60, ftol=1e-3 / max(abs(f0), 1.0), gtol=1e-10))
             if not res.fun < fun:
                 break
-            u, fun = res.x, res.fun
+            v, fun = res.x, res.fun
+        u = v * shrink
         if not fun < f0 - 1.0:
             # no progress: far from any optimum the cold-start profile is too rough for a line
             # search (a misalignment on the right split circle but at the wrong azimuth); the
@@ -510,6 +532,13 @@ class Problem:
     def evaluate(self, fit: Fit) -> "Comparison":
         """Error, its breakdown, and the lines of the data against the modes of the fitted model."""
         return _comparison(self, fit)
+
+
+PRECONDITION_STEP = 1e-3
+"""Step [search units] of the curvature probe of :meth:`Problem._gradient_search`."""
+PRECONDITION_RISE = 2.0
+"""Least drop of the profile at that step [log-likelihood] to precondition a direction (below it the
+probe measures the cold fits' jitter, a few hundredths)."""
 
 
 def _step(name, value, bounds):
