@@ -165,15 +165,22 @@ def _fit_job(job):
     return fit, err, time.perf_counter() - t0, missing
 
 
-def _map_fits(pb, jobs, workers, score=True):
-    """Fit the jobs (effects, names, fixed), in ``workers`` forked processes when > 1."""
+def _map_fits(pb, jobs, workers, score=True, cost=None):
+    """Fit the jobs (effects, names, fixed), in ``workers`` forked processes when > 1, the most
+    costly first (``cost``: an estimate per job), so that no long fit starts last; results in the
+    order of ``jobs``."""
     global _PROBLEM
     _PROBLEM = pb
     jobs = [(*j, score) for j in jobs]
     if workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
+        order = np.argsort(-np.asarray(cost, float), kind="stable") if cost is not None else np.arange(len(jobs))
         with mp.get_context("fork").Pool(min(workers, len(jobs))) as pool:
-            return pool.map(_fit_job, jobs, chunksize=1)
+            done = pool.map(_fit_job, [jobs[i] for i in order], chunksize=1)
+        out = [None] * len(jobs)
+        for i, r in zip(order, done):
+            out[i] = r
+        return out
     return [_fit_job(j) for j in jobs]
 
 
@@ -215,7 +222,10 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
     singles = []
     jobs = [(c.effects, c.fit, None) for c in cands]
     base_missing = [u["frequency_hz"] for u in base_cmp.unexplained()]
-    for c, (fit, err, secs, missing) in zip(cands, _map_fits(pb, jobs, workers)):
+    seconds = {}  # each candidate's first fit: the cost estimate of its later ones
+    # (first fits: the more parameters, the longer the search)
+    for c, (fit, err, secs, missing) in zip(cands, _map_fits(pb, jobs, workers, cost=[len(c.fit) for c in cands])):
+        seconds[c.name] = secs
         if fit.loglike < base_fit.loglike:  # the search ended below the baseline: the candidate is off
             fit, err, missing = _no_worse(fit, base_fit, c), baseline.error, base_missing
         singles.append((c, fit, Step(c.name, err, _fitted(fit, c.fit), fit.loglike,
@@ -237,7 +247,8 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
             jobs = [(tuple(dict.fromkeys(current.effects + c.effects)), c.fit, current.parameters)
                     for c, _, _ in remaining]
             trials = []
-            for (c, _, _), (fit, err, *_) in zip(remaining, _map_fits(pb, jobs, workers)):
+            cost = [seconds.get(c.name, 0.0) for c, _, _ in remaining]
+            for (c, _, _), (fit, err, *_) in zip(remaining, _map_fits(pb, jobs, workers, cost=cost)):
                 if not fit.loglike >= current.loglike:
                     fit, err = _no_worse(fit, current, c), comparisons[-1].error
                 trials.append((c, fit, err))
