@@ -26,6 +26,18 @@ def test_synth_writes_the_csv_contract(doublet_csv):
     assert len(lines) == 1 + 14400
 
 
+def test_synth_writes_the_channels_asked_for_and_refuses_unknown_or_repeated_ones(tmp_path, capsys):
+    """--channels x,y,z,eta,phi (PETER without theta) writes those columns in that order; a
+    channel unknown or given twice is refused by name and no file is written."""
+    out = tmp_path / "r.csv"
+    assert main(["synth", str(out), "--duration", "10", "--fs", "2", "--channels", "x,y,z,eta,phi"]) == 0
+    assert out.read_text().splitlines()[0] == "time,x,y,z,eta,phi"
+    for bad, match in (("x,q", "'q' unknown"), ("x,y,x", "x given twice"), ("theta,", "'' unknown")):
+        bad_out = tmp_path / "bad.csv"
+        assert main(["synth", str(bad_out), "--duration", "10", "--fs", "2", "--channels", bad]) == 2
+        assert match in capsys.readouterr().err and not bad_out.exists()
+
+
 def test_compare_json_shows_the_ideal_model_missing_the_upper_line(doublet_csv, capsys):
     """compare --json: one object; the ideal model has no mode at the 0.585 Hz line, named as such."""
     assert main(["compare", str(doublet_csv), "--json"]) == 0

@@ -301,10 +301,14 @@ def cmd_synth(args) -> int:
     for name, value in (("--duration", args.duration), ("--fs", args.fs)):
         if not value > 0:
             raise UserError(f"{name} {value!r}: allowed a positive number")
-    chans = args.channels or list(OUTPUTS)
+    chans = [c.strip() for c in args.channels.split(",")] if args.channels is not None else list(OUTPUTS)
     bad = [c for c in chans if c not in OUTPUTS]
     if bad:
-        raise UserError(f"--channels {', '.join(bad)}: allowed " + ", ".join(OUTPUTS))
+        raise UserError(f"--channels {args.channels!r}: {', '.join(map(repr, bad))} unknown; allowed a comma-separated "
+                        "list of " + ", ".join(OUTPUTS))
+    twice = sorted({c for c in chans if chans.count(c) > 1})
+    if twice:
+        raise UserError(f"--channels {', '.join(twice)} given twice: allowed each of " + ", ".join(OUTPUTS) + " once")
     syn = synthesize(args.model, _overrides(args, effects), resolve(effects), duration=args.duration, fs=args.fs,
                      seed=args.seed, **({"force_asd": tuple(args.force_asd)} if args.force_asd else {}),
                      **({"sensor_asd": tuple(args.sensor_asd)} if args.sensor_asd else {}))
@@ -426,7 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--duration", type=float, default=7200.0, help="record length [s]")
     p.add_argument("--fs", type=float, default=25.0, help="sample rate [Hz]")
-    p.add_argument("--channels", nargs="+", help="channels written (default all six)")
+    p.add_argument("--channels", help="channels written, comma-separated, e.g. x,y,z,eta,phi (default all six)")
     p.add_argument("--force-asd", type=float, nargs=6, metavar="ASD",
                    help="white force/torque noise on F_x F_y F_z tau_x tau_y tau_z [N or N m per sqrt(Hz)] "
                         "(default: peterfmu.synth.DEFAULT_FORCE_ASD, 3e-10 3e-10 3e-9 1e-13 1e-13 1e-13)")
