@@ -401,16 +401,14 @@ class Problem:
         ll, nf = self.profile(effects, params, start=best[2])
         return Fit(effects, params, ll, nf, len(names))
 
-    def envelope_gradient(self, effects, params, names, nf, h, ll0, whittle=None, curvature=False):
+    def envelope_gradient(self, effects, params, names, nf, h, ll0, whittle=None):
         """Gradient of the line-core profile log-likelihood in the parameters ``names`` at
         ``params``, whose nuisance optimum is ``nf``: by the envelope theorem it is the partial
         derivative at the nuisance held, here by central differences of steps ``h`` (one-sided at a
         bound). Costs 2 k likelihood evaluations instead of 2 k nuisance fits. ``whittle``: the full
-        likelihood instead of the line cores. With ``curvature`` also the second differences at
-        the nuisance held (nan at a bound): the curvature of the profile is at most that."""
+        likelihood instead of the line cores."""
         w = whittle or self.core
         g = np.zeros(len(names))
-        c = np.full(len(names), np.nan)
         npair = nf.pair.shape[1]
         for i, n in enumerate(names):
             vals = []
@@ -426,12 +424,11 @@ class Problem:
             up, down = vals
             if up is not None and down is not None:
                 g[i] = (up - down) / (2 * h[i])
-                c[i] = (up + down - 2 * ll0) / h[i] ** 2
             elif up is not None:
                 g[i] = (up - ll0) / h[i]
             elif down is not None:
                 g[i] = (ll0 - down) / h[i]
-        return (g, c) if curvature else g
+        return g
 
     def _gradient_search(self, effects, names, fixed, x0, scale, bounds, f, warm):
         """L-BFGS-B on the line-core profile likelihood with envelope gradients
