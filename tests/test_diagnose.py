@@ -177,6 +177,46 @@ def test_pulls_of_the_anisotropy_fit_have_unit_width():
     assert np.all((0.4 < pulls.std(axis=0, ddof=1)) & (pulls.std(axis=0, ddof=1) < 2.0)), pulls
 
 
+def test_pulls_of_a_noise_driven_swing_loss_have_unit_width_and_no_bias():
+    """A swing of Q = 200 (loss_swing 0.005) driven only by the synth's default white forces, from
+    rest, in 6 records (seeds 400..405, 2 h at 2 Hz; its amplitude decays by e^-14 within a 1600 s
+    segment, so every segment starts in the stationary state): the fit is unbiased and its sigma
+    right, |mean pull| < 1.3 and pull std in 0.4..2 (as the anisotropy pulls above). Measured: loss
+    0.00498 +- 0.00042, pulls -0.11 +- 0.76. Before the stationary start
+    (likelihood.Whittle.stationary) the free carried-in power let a too-wide line fit the core:
+    0.0091 +- 0.0027 (README)."""
+    truth, pulls = 0.005, []
+    for seed in range(400, 406):
+        syn = synthesize("single", {"loss_swing": truth}, resolve(["damping"]), duration=7200.0, fs=2.0, seed=seed)
+        res = fit(as_measurement(syn), ["damping"])
+        pulls.append((res.values["loss_swing"] - truth) / res.errors["loss_swing"])
+    assert abs(np.mean(pulls)) < 1.3, pulls
+    assert 0.4 < np.std(pulls, ddof=1) < 2.0, pulls
+
+
+def test_a_ringdown_keeps_its_carried_in_power_free_and_a_stationary_line_does_not():
+    """Whittle.stationary: a damped swing (loss 0.01, amplitude down e^-28 per 1600 s segment)
+    that rings down from 3e-5 rad at the start (this module's records) is a ringdown, its line
+    ~9e4 times the median segment's power in the first segment (Spectra.ringing), so its carried-in
+    power stays a free nuisance parameter; the same swing driven by the synth's white forces from
+    rest is stationary (ratio below RINGING_RATIO = 10), its carried-in power held: zero above the
+    stationary state. The undamped torsion and the bounce never are (they do not forget their start)."""
+    from peterfmu.compare import Problem
+    from peterfmu.likelihood import RINGING_RATIO
+    hidden = {"loss_swing": 0.01}
+    driven = as_measurement(synthesize("single", hidden, resolve(["damping"]), duration=7200.0, fs=2.0, seed=400))
+    for m, swing_held in ((record(hidden, ["damping"], seed=21), False), (driven, True)):
+        pb = Problem(m)
+        md = pb.modal(("damping",), hidden)
+        swing = np.abs(md.freqs_hz - 0.5705) < 0.01
+        assert np.all(pb.whittle.stationary(md)[swing] == swing_held), (pb.whittle.stationary(md), md.freqs_hz)
+        assert not np.any(pb.whittle.stationary(md)[~swing])
+        b = int(round(md.freqs_hz[swing][0] / pb.spectra.df)) - pb.spectra.first_bin
+        assert (pb.spectra.ringing[b] <= RINGING_RATIO) == swing_held, pb.spectra.ringing[b]
+        held = pb.whittle.held(md, (len(md.poles), len(m.channels), pb.whittle.pairs(md).shape[1]))
+        assert np.array_equal(held[:len(md.poles)], pb.whittle.stationary(md))
+
+
 def test_a_tie_of_an_exactly_degenerate_pair_names_the_usual_suspect():
     """kappa_t and I33 fix the torsion line only through sqrt(kappa_t / I33) (compare.EXACTLY_DEGENERATE):
     their fits tie to round-off, and the diagnosis names kappa_t (a fibre constant is the less well

@@ -23,7 +23,7 @@ from .likelihood import Whittle, active_bins, deviance, expected_deviance, modal
 from .lines import find_lines, local_continuum, peak_shape
 from .model import OUTPUTS, assemble
 from .parameters import ParameterError, Values, table
-from .spectral import cross_spectra, mode_kernels
+from .spectral import cross_spectra
 
 REESTIMATES = {
     "single": ("kappa_t", "kappa_b", "l0", "l1", "l_c", "I33", "m"),
@@ -684,7 +684,7 @@ def model_spectra(problem: Problem, fit: Fit):
     md = problem.modal(fit.effects, fit.parameters)
     s = problem.spectra
     bins = np.arange(len(s.freqs)) + s.first_bin
-    ker = mode_kernels(md.poles, bins.astype(float), s.nperseg)
+    ker = problem.whittle.kernels(md, bins.astype(float))
     return problem.whittle.expected(md, ker, fit.nuisance), md
 
 

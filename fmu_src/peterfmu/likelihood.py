@@ -39,6 +39,14 @@ SCORING_STEPS = 30
 """Fisher-scoring steps of a nuisance fit before L-BFGS-B takes over (:meth:`Whittle._fit`)."""
 LOG_FLOOR = -60.0
 """Lowest log power of a mode's nuisance (a mode with no line in the data goes there)."""
+FORGETS = 5.0
+"""A mode forgets its start within a segment when its amplitude falls by e^-FORGETS over one
+(:meth:`Whittle.stationary`)."""
+RINGING_RATIO = 10.0
+"""A line rings down (its carried-in power stays free) when one segment holds more than this times
+the median segment's power about it in some channel (:attr:`peterfmu.spectral.Spectra.ringing`). A
+stationary line's segment power over 9 bins scatters as a Gamma of ~4.6 degrees of freedom (9 Hann
+bins / 1.94): above 10 x its median with odds ~1e-9 per segment and channel."""
 
 
 @dataclass
@@ -197,9 +205,73 @@ class Whittle:
         self.floor = noise_floor(spectra)  # for the cold starts (once, not per fit: a quantile over all bins)
         self.trace = np.einsum("bii->b", self.P).real
 
-    def kernels(self, m: Modal):
-        """Line-shape kernels of each mode at the active bins."""
-        return mode_kernels(m.poles, self.bins, self.s.nperseg)
+    def kernels(self, m: Modal, bins=None):
+        """Line-shape kernels of each mode at the active bins (or at ``bins``): for a mode that
+        forgets its start within a segment and whose line is stationary (:meth:`stationary`), the
+        driven kernels are the stationary ones, the start's variance s2 / (1 - |mu|^2) and its mean
+        square kappa s2 / (1 - mu^2) ringing down through the window, added to the response during
+        the segment (spectral module docstring): its carried-in power ``p`` is then what a ringdown
+        brings on top, held at zero (:meth:`held`)."""
+        ker = mode_kernels(m.poles, self.bins if bins is None else bins, self.s.nperseg)
+        st = self.stationary(m)
+        if st.any():
+            mu = m.poles[st]
+            g = 1.0 / (1.0 - np.abs(mu) ** 2)
+            ker.driven[:, st] += g * ker.ringdown[:, st]
+            ker.driven_image[:, st] += g * ker.ringdown_image[:, st]
+            cross = ker.cross[:, st] + ker.ringdown_cross[:, st] / (1.0 - mu ** 2)
+            bound = np.sqrt(ker.driven[:, st] * ker.driven_image[:, st])  # Cauchy-Schwarz against round-off
+            ker.cross[:, st] = np.where(np.abs(cross) > bound, cross / np.maximum(np.abs(cross), 1e-300) * bound,
+                                        cross)
+        return ker
+
+    def stationary(self, m: Modal) -> np.ndarray:
+        """Modes (bool, shape (m,)) whose start in each segment is the stationary state of their
+        excitation: they forget their start within a segment (amplitude down by e^-:data:`FORGETS`),
+        and no segment holds more than :data:`RINGING_RATIO` times the median segment's power about
+        their line in any channel (a ringdown, a kick, sits in one or two segments).
+
+        Why it matters: a free carried-in power of such a mode enters at the window's quiet start, so
+        only a ringing thousands of times its stationary level shows, and then as a line narrower
+        than the mode's own (a decay t^2 exp(-t / tau) under the window's rise); on a noise-driven
+        record that free shape let a too-wide mode fit the line core (swing loss 0.005 came out 0.0091
+        +- 0.0027 over six seeds; the free power, e^7 times the stationary one, gained 37-42 at 0.009
+        and 1-2 at the truth)."""
+        key = ("stationary", self.s.df)
+        if key not in m.cache:
+            m.cache[key] = self._stationary(m)
+        return m.cache[key]
+
+    def _stationary(self, m):
+        out = np.zeros(len(m.poles), bool)
+        ringing = self.s.ringing
+        if ringing is None:
+            return out  # too few segments to tell a ringdown from scatter: the power stays free
+        forgets = np.abs(m.poles) ** self.s.nperseg < np.exp(-FORGETS)
+        for k in np.flatnonzero(forgets):
+            b = int(round(m.freqs_hz[k] / self.s.df)) - self.s.first_bin
+            # a line outside the record's band has nothing to ring there
+            out[k] = not (0 <= b < len(ringing)) or ringing[b] <= RINGING_RATIO
+        return out
+
+    def held(self, m: Modal, nf_shape) -> np.ndarray:
+        """Nuisance parameters (bool over ``nf.vector()``) held by the model, not fitted: the
+        carried-in power (at :data:`LOG_FLOOR`) and its phase of each :meth:`stationary` mode, and
+        the angles of a pair with such a member (they would bring its carried-in power back through
+        its partner's latent vector). ``nf_shape``: (number of modes, of channels, of pairs)."""
+        nm, nc, npair = nf_shape
+        st = self.stationary(m)
+        out = np.zeros(4 * nm + nc + 2 * npair, bool)
+        if st.any():
+            out[:nm] = st
+            k = 2 * nm + nc
+            out[k:k + nm] = out[k + nm:k + 2 * nm] = st
+            if npair:
+                lo, hi = self.pairs(m)
+                either = st[lo] | st[hi]
+                k += 2 * nm
+                out[k:k + npair] = out[k + npair:k + 2 * npair] = either
+        return out
 
     def pairs(self, m: Modal) -> np.ndarray:
         """Index pairs (2, npairs) of modes closer than :data:`PAIR_BINS` bins, whose carried-in
@@ -399,6 +471,12 @@ class Whittle:
         p = np.max(excess[:, None] / np.maximum(r1, 1e-300) * (r1 > 0.1 * r1.max(axis=0)), axis=0)
         p = np.maximum(p, np.exp(LOG_FLOOR))
         s2 = p * 1e-6
+        st = self.stationary(m)
+        if st.any():  # held at the floor, their line comes from the stationary driven kernel
+            d = ker.driven[:, st]
+            s2[st] = np.maximum(np.max(excess[:, None] / np.maximum(d, 1e-300) * (d > 0.1 * d.max(axis=0)), axis=0),
+                                np.exp(LOG_FLOOR))
+            p[st] = np.exp(LOG_FLOOR)
         return np.log(p), np.log(s2), np.log(noise)
 
     def fit_nuisance(self, m: Modal, start=None, tol: float = 1e-3, noise=None) -> NuisanceFit:
@@ -406,12 +484,12 @@ class Whittle:
         ``noise`` (log sensor noise) given, over the modes' parameters only. ``start``: a
         :class:`NuisanceFit` (of this or a similar model) or None."""
         ker = self.kernels(m)
-        ip, _, inoise = self.initial(m, ker)
+        ip, is2, inoise = self.initial(m, ker)
         npair = self.pairs(m).shape[1]
         if start is not None and len(start.log_p) != len(m.poles):
             start = None  # a start from a model with other modes (one stopped oscillating): cold
         if start is None:  # cold: the modes against the quiet-bin noise first, then everything
-            x = self.zero(m, ip, ip - 14.0, inoise if noise is None else noise)
+            x = self.zero(m, ip, np.where(self.stationary(m), is2, ip - 14.0), inoise if noise is None else noise)
             if noise is None:
                 x = self._fit(m, ker, x, tol, fixed_noise=True)
         else:
@@ -447,7 +525,11 @@ class Whittle:
         free = np.ones(len(x0.vector()), bool)
         if fixed_noise:
             free[2 * nm:2 * nm + nc] = False
+        held = self.held(m, (nm, nc, x0.pair.shape[1]))
+        free &= ~held
         x = x0.vector()
+        # (a warm start may come from a model that let these ring)
+        x = np.where(held, np.where(np.arange(len(x)) < nm, LOG_FLOOR, 0.0), x)
         # no mode may carry more than 100 times the record's largest bin: beyond that S spans more than
         # double precision against the sensor noise and round-off, not data, would drive the fit
         big = np.log(100.0 * np.max(self.trace))

@@ -27,6 +27,8 @@ import numpy as np
 HANN_C = np.array([-0.25, 0.5, -0.25])
 """Periodic Hann window as three exponentials: w_j = sum_k c_k exp(2 pi i k j / L), k = -1, 0, 1."""
 HANN_K = np.array([-1.0, 0.0, 1.0])
+RINGING_HALF_BINS = 4
+"""Half-width [bins] of the band about a bin whose power per segment :attr:`Spectra.ringing` compares."""
 ENBW_BINS = 1.5
 """Equivalent noise bandwidth of the Hann window [bins]: neighbouring bins are not independent."""
 
@@ -56,6 +58,11 @@ class Spectra:
     first_bin : int
         Index of ``freqs[0]`` in the segment DFT (the lowest bins, where a record's offset and drift
         leak, are left out).
+    ringing : ndarray, shape (nb,), optional
+        Per bin, the largest ratio over the channels of one segment's power within
+        :data:`RINGING_HALF_BINS` bins of it to the median segment's: about 1 where the record is
+        stationary, large where a line rings down or is kicked in one or two segments
+        (:meth:`peterfmu.likelihood.Whittle.stationary`). None with fewer than 3 segments.
     """
 
     freqs: np.ndarray
@@ -67,6 +74,7 @@ class Spectra:
     nseg: int
     nu: float
     first_bin: int
+    ringing: np.ndarray = None
 
     @property
     def df(self) -> float:
@@ -125,14 +133,29 @@ def cross_spectra(x, fs: float, channels, segments=None, nperseg: int | None = N
         raise ValueError(f"no stretch holds one segment of {L} samples")
     nb = L // 2 + 1 - first_bin
     P = np.zeros((nb, nc, nc), dtype=complex)
-    for s in starts:
+    power = np.empty((len(starts), nb, nc), np.float32)  # per segment, bin and channel
+    for k, s in enumerate(starts):
         seg = x[s:s + L] / scale
         X = np.fft.rfft((seg - seg.mean(axis=0)) * w[:, None], axis=0)[first_bin:]
         P += X[:, :, None] * X[:, None, :].conj()
+        power[k] = np.abs(X) ** 2
     P /= len(starts)
     nu = len(starts) / (1.0 + 2.0 * 0.167 ** 2 * (1.0 - 1.0 / len(starts)))
     freqs = (np.arange(nb) + first_bin) * fs / L
-    return Spectra(freqs, P, tuple(channels), scale, fs, L, len(starts), nu, first_bin)
+    return Spectra(freqs, P, tuple(channels), scale, fs, L, len(starts), nu, first_bin, _ringing(power))
+
+
+def _ringing(power):
+    """:attr:`Spectra.ringing` from the per-segment powers (nseg, nb, nc)."""
+    if len(power) < 3:
+        return None
+    h = RINGING_HALF_BINS
+    c = np.concatenate([np.zeros((len(power), 1, power.shape[2])), np.cumsum(power, axis=1, dtype=float)], axis=1)
+    nb = power.shape[1]
+    lo, hi = np.clip(np.arange(nb) - h, 0, nb), np.clip(np.arange(nb) + h + 1, 0, nb)
+    band = c[:, hi] - c[:, lo]                                   # (nseg, nb, nc)
+    med = np.median(band, axis=0)
+    return np.max(band.max(axis=0) / np.where(med > 0, med, np.inf), axis=1)
 
 
 def _geo(r, r_last, L):
