@@ -198,12 +198,40 @@ def test_fmu_state_restores_the_dynamic_state_exactly(fmu):
     assert y1 == y2
 
 
+def test_fmpy_simulate_exits_0_from_folders_of_every_length(fmu, tmp_path):
+    """pythonfmu 0.7.0 released its interpreter state a second time after exit had freed it (a
+    write into freed memory; the shim now releases it first, README "What we fixed"). Whether
+    glibc noticed depended on the heap's layout: fmpy simulate of this FMU aborted (rc -6,
+    "corrupted double-linked list") in every run from a folder of 31-34 characters, i.e. from
+    pytest's own tmp folders, and never from the others. So the FMU runs once from folders of
+    every length from 20 to 60 characters; each run must exit 0."""
+    import tempfile
+    fmpy_cli = Path(sys.executable).with_name("fmpy")
+    failed, lengths = [], []
+    with tempfile.TemporaryDirectory() as base:  # short (tmp_path itself is ~60 characters)
+        for n in range(20, 61):
+            if n - len(base) - 1 < 1:
+                continue
+            folder = Path(base) / ("d" * (n - len(base) - 1))
+            folder.mkdir()
+            copy = folder / fmu.name
+            copy.write_bytes(fmu.read_bytes())
+            lengths.append(len(str(folder)))
+            r = subprocess.run([str(fmpy_cli), "simulate", str(copy), "--stop-time", "1", "--output-file",
+                                str(tmp_path / "o.csv")], capture_output=True, text=True)
+            if r.returncode != 0:
+                failed.append((len(str(folder)), r.returncode, r.stderr[-300:]))
+    assert set(range(31, 35)) <= set(lengths), lengths
+    assert not failed, failed
+
+
 def test_fifty_consecutive_fmpy_simulate_shell_runs_exit_0(fmu, tmp_path):
     """Issue #2 saw rc 134 ("corrupted double-linked list") at interpreter exit; cause and fix: README."""
     fmpy_cli = Path(sys.executable).with_name("fmpy")
     cmd = [str(fmpy_cli), "simulate", str(fmu), "--stop-time", "1000", "--output-interval", "0.04",
            "--start-values", "theta_start", "1e-5", "phi_start", "1e-4", "--output-file", str(tmp_path / "o.csv")]
-    codes = [subprocess.run(cmd, capture_output=True).returncode for _ in range(50)]
-    assert codes == [0] * 50
+    runs = [subprocess.run(cmd, capture_output=True, text=True) for _ in range(50)]
+    failed = [(k, r.returncode, r.stderr[-1500:]) for k, r in enumerate(runs) if r.returncode != 0]
+    assert not failed, failed
     data = np.genfromtxt(tmp_path / "o.csv", delimiter=",", names=True)
     assert len(data) == 25001 and data["theta"][0] == 1e-5

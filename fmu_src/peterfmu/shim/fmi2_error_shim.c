@@ -41,6 +41,22 @@
 
 static void *inner_lib = NULL;
 
+/* pythonfmu 0.7.0 keeps its interpreter state in a namespace-scope std::shared_ptr and resets it
+ * once more from a destructor function (onLibraryUnload -> finalizePythonInterpreter). At process
+ * exit the static is destroyed first (the atexit list) and the destructor function runs after it
+ * (_dl_fini): it releases the freed control block again, a write into freed memory. That
+ * corrupted the heap, and glibc aborted later in another library's exit code ("corrupted
+ * double-linked list", rc 134 or -6, in every run whose heap happened to line up: fmpy simulate
+ * of an FMU in a folder of 31-34 characters; valgrind: an invalid read in finalizePythonInterpreter
+ * of a block freed in __run_exit_handlers). Reset it here first, while the static is alive: this
+ * handler is registered after the library's static constructors, so it runs before their
+ * destructors, and the later reset finds an empty pointer. */
+static void release_interpreter_state(void)
+{
+    void (*finalize)(void) = inner_lib ? (void (*)(void))dlsym(inner_lib, "finalizePythonInterpreter") : NULL;
+    if (finalize != NULL) finalize();
+}
+
 static void *inner(const char *name)
 {
     if (inner_lib == NULL) {
@@ -58,6 +74,7 @@ static void *inner(const char *name)
             fprintf(stderr, "peterfmu shim: cannot load %s: %s\n", path, dlerror());
             return NULL;
         }
+        atexit(release_interpreter_state);
     }
     return dlsym(inner_lib, name);
 }
