@@ -314,3 +314,19 @@ def test_sample_averaged_innovation_coherence_is_the_integral_of_the_mode_over_o
     u = (np.arange(20000) + 0.5) * T / 20000
     want = np.sum(np.exp(2 * lam * u)) / np.sum(np.exp(2 * lam.real * u))
     assert abs(sample_coherence(np.array([lam]), 1 / T)[0] - want) < 1e-6
+
+
+def test_curvature_beside_a_bound_keeps_its_cross_term():
+    """compare.curvature of a quadratic with Hessian [[4, 1.5], [1.5, 9]] whose first parameter has
+    a bound 0.5 below the point (a small loss: its 10-sigma steps leave the range, the function is
+    inf there): the diagonal from the side within the bound, the cross term from the two quadrants
+    within it, both exact for a quadratic (rel. 1e-9). Until 2026-12-16 the out-of-range quadrants
+    made the cross term NaN, and with it every standard error of the fit."""
+    from peterfmu.compare import curvature
+    H_true = np.array([[4.0, 1.5], [1.5, 9.0]])
+
+    def f(x):
+        return np.inf if x[0] < -0.5 else 0.5 * x @ H_true @ x
+
+    H = curvature(f, np.zeros(2), np.array([1e-3, 1e-3]))
+    assert np.allclose(H, H_true, rtol=1e-9, atol=0), H

@@ -13,6 +13,7 @@ the same record (same bins, same normalisation). Model selection uses the likeli
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -232,6 +233,19 @@ class Problem:
             start = start if start is not None else self.profile(effects, params, core=True)[1]
             nf = self.whittle.fit_nuisance(md, start=start)
         return nf.loglike, nf
+
+    @contextmanager
+    def frozen(self, fit: Fit):
+        """Within this block the full likelihood keeps ``fit``'s decision of which modes start every
+        segment stationary (:meth:`peterfmu.likelihood.Whittle.stationary`): it depends on how fast
+        a mode decays, so the profile steps at the loss where a mode starts to forget its start
+        (0.0017 for the swing in 1600 s segments), and curvature steps across it left a loss of
+        0.0027 (sigma 0.00037) without a standard error."""
+        self.whittle.frozen = self.whittle.stationary(self.modal(fit.effects, fit.parameters))
+        try:
+            yield
+        finally:
+            self.whittle.frozen = None
 
     def bounds(self, effects, name):
         rows = dict(self.values(effects).rows)
@@ -571,7 +585,8 @@ def curvature(f, x0, h0, max_rounds: int = 6):
     nuisance fit fell into a poor local optimum): a step whose mean rise (f(x+h) + f(x-h)) / 2 - f(x)
     stays below :data:`CURVATURE_MIN_RISE` measures jitter and grows tenfold; a side rising more
     than twice the other fell into a hole, and the other side alone gives the curvature; each
-    cross term is the median of its four one-quadrant estimates (exact for a quadratic)."""
+    cross term is the median of its four one-quadrant estimates (exact for a quadratic), of those
+    within the bounds."""
     x0 = np.asarray(x0, float)
     h = np.asarray(h0, float).copy()
     k = len(x0)
@@ -602,8 +617,12 @@ def curvature(f, x0, h0, max_rounds: int = 6):
                     x[i] += si * h[i]
                     x[j] += sj * h[j]
                     fi, fj = side[i, 0 if si > 0 else 1], side[j, 0 if sj > 0 else 1]
-                    est.append((f(x) - fi - fj + f0) / (si * sj * h[i] * h[j]))
-            H[i, j] = H[j, i] = float(np.median(est))
+                    fx = f(x)
+                    # a quadrant beyond a bound (a loss stepped below zero) has no value: the others
+                    # (a 10-sigma step of a loss of 0.0027 +- 0.00037 left the correlation NaN)
+                    if np.isfinite(fx) and np.isfinite(fi) and np.isfinite(fj):
+                        est.append((fx - fi - fj + f0) / (si * sj * h[i] * h[j]))
+            H[i, j] = H[j, i] = float(np.median(est)) if est else np.nan
     return H
 
 

@@ -95,7 +95,8 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, prob
             x[inner] = xi
             return negll(x)
 
-        with np.errstate(divide="ignore", invalid="ignore"):  # a flat parameter's steps reach inf
+        # (the steps keep the fit's choice of modes that start stationary: Problem.frozen)
+        with np.errstate(divide="ignore", invalid="ignore"), pb.frozen(best):  # a flat parameter's steps reach inf
             H = curvature(negll_inner, x0[inner], h0[inner])
         # a parameter the record does not constrain (a bounce loss with no bounce line: its profile
         # stays flat until the growing steps leave the bounds) has no curvature: sigma inf, and the

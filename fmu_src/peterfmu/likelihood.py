@@ -203,6 +203,7 @@ class Whittle:
         self.rest_diag = np.einsum("bii->i", rest).real if len(rest) else np.zeros(len(spectra.channels))
         self.wp = spectra.window_power
         self.floor = noise_floor(spectra)  # for the cold starts (once, not per fit: a quantile over all bins)
+        self.frozen = None  # a decision of stationary() held while a fit's neighbourhood is probed
         self.trace = np.einsum("bii->b", self.P).real
 
     def kernels(self, m: Modal, bins=None):
@@ -236,7 +237,14 @@ class Whittle:
         than the mode's own (a decay t^2 exp(-t / tau) under the window's rise); on a noise-driven
         record that free shape let a too-wide mode fit the line core (swing loss 0.005 came out 0.0091
         +- 0.0027 over six seeds; the free power, e^7 times the stationary one, gained 37-42 at 0.009
-        and 1-2 at the truth)."""
+        and 1-2 at the truth).
+
+        The price: the profile likelihood steps at the loss where a mode starts to forget its start
+        (0.0017 for the swing in 1600 s segments). Tried and not kept: holding every damped mode
+        (a search from zero loss then stalled where the undamped mode's free power met the damped
+        one's held power), and a cap on the carried-in power falling smoothly with the decay (a
+        torsion loss the record cannot see, 1e-5 of a bin wide, then wandered to 0.08: the new
+        coherent start gave its flat profile a slope)."""
         key = ("stationary", self.s.df)
         if key not in m.cache:
             m.cache[key] = self._stationary(m)
@@ -247,6 +255,9 @@ class Whittle:
         ringing = self.s.ringing
         if ringing is None:
             return out  # too few segments to tell a ringdown from scatter: the power stays free
+        if self.frozen is not None and len(self.frozen) == len(m.poles):
+            # a decision held (:meth:`peterfmu.compare.Problem.frozen`), where a stationary state exists
+            return self.frozen & (1.0 - np.abs(m.poles) ** self.s.nperseg > 1e-6)
         forgets = np.abs(m.poles) ** self.s.nperseg < np.exp(-FORGETS)
         for k in np.flatnonzero(forgets):
             b = int(round(m.freqs_hz[k] / self.s.df)) - self.s.first_bin

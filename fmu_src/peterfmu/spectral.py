@@ -146,16 +146,21 @@ def cross_spectra(x, fs: float, channels, segments=None, nperseg: int | None = N
 
 
 def _ringing(power):
-    """:attr:`Spectra.ringing` from the per-segment powers (nseg, nb, nc)."""
+    """:attr:`Spectra.ringing` from the per-segment powers (nseg, nb, nc), a channel at a time (a
+    day at 25 Hz: 95 segments of 22 500 bins)."""
     if len(power) < 3:
         return None
+    nseg, nb, nc = power.shape
     h = RINGING_HALF_BINS
-    c = np.concatenate([np.zeros((len(power), 1, power.shape[2])), np.cumsum(power, axis=1, dtype=float)], axis=1)
-    nb = power.shape[1]
     lo, hi = np.clip(np.arange(nb) - h, 0, nb), np.clip(np.arange(nb) + h + 1, 0, nb)
-    band = c[:, hi] - c[:, lo]                                   # (nseg, nb, nc)
-    med = np.median(band, axis=0)
-    return np.max(band.max(axis=0) / np.where(med > 0, med, np.inf), axis=1)
+    out = np.zeros(nb)
+    for c in range(nc):
+        cum = np.zeros((nseg, nb + 1))
+        np.cumsum(power[:, :, c], axis=1, dtype=float, out=cum[:, 1:])
+        band = cum[:, hi] - cum[:, lo]                                # (nseg, nb)
+        med = np.median(band, axis=0)
+        out = np.maximum(out, band.max(axis=0) / np.where(med > 0, med, np.inf))
+    return out
 
 
 def _geo(r, r_last, L):
