@@ -23,7 +23,7 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.special import digamma
 
-from .spectral import Spectra, apparent_hz, mode_kernels
+from .spectral import Spectra, apparent_hz, mode_kernels, within_cauchy_schwarz
 
 BIN_CORRELATION = 1.0 + 2.0 * (4.0 / 9.0 + 1.0 / 36.0)
 """Variance inflation of sums over neighbouring Hann bins (see the module docstring)."""
@@ -220,10 +220,8 @@ class Whittle:
             g = 1.0 / (1.0 - np.abs(mu) ** 2)
             ker.driven[:, st] += g * ker.ringdown[:, st]
             ker.driven_image[:, st] += g * ker.ringdown_image[:, st]
-            cross = ker.cross[:, st] + ker.ringdown_cross[:, st] / (1.0 - mu ** 2)
-            bound = np.sqrt(ker.driven[:, st] * ker.driven_image[:, st])  # Cauchy-Schwarz against round-off
-            ker.cross[:, st] = np.where(np.abs(cross) > bound, cross / np.maximum(np.abs(cross), 1e-300) * bound,
-                                        cross)
+            ker.cross[:, st] = within_cauchy_schwarz(ker.cross[:, st] + ker.ringdown_cross[:, st] / (1.0 - mu ** 2),
+                                                     ker.driven[:, st], ker.driven_image[:, st])
         return ker
 
     def stationary(self, m: Modal) -> np.ndarray:
@@ -477,16 +475,17 @@ class Whittle:
     def initial(self, m: Modal, ker):
         """Starting nuisance: noise from the quiet bins, each mode's power from its tallest bin."""
         noise = self.floor / self.wp
-        r1 = ker.ringdown
         excess = np.clip(self.trace - np.sum(noise) * self.wp, 0.0, None)
-        p = np.max(excess[:, None] / np.maximum(r1, 1e-300) * (r1 > 0.1 * r1.max(axis=0)), axis=0)
-        p = np.maximum(p, np.exp(LOG_FLOOR))
+
+        def tallest(k):  # the power per unit kernel k that fills the tallest excess under its line
+            return np.maximum(np.max(excess[:, None] / np.maximum(k, 1e-300) * (k > 0.1 * k.max(axis=0)), axis=0),
+                              np.exp(LOG_FLOOR))
+
+        p = tallest(ker.ringdown)
         s2 = p * 1e-6
         st = self.stationary(m)
         if st.any():  # held at the floor, their line comes from the stationary driven kernel
-            d = ker.driven[:, st]
-            s2[st] = np.maximum(np.max(excess[:, None] / np.maximum(d, 1e-300) * (d > 0.1 * d.max(axis=0)), axis=0),
-                                np.exp(LOG_FLOOR))
+            s2[st] = tallest(ker.driven[:, st])
             p[st] = np.exp(LOG_FLOOR)
         return np.log(p), np.log(s2), np.log(noise)
 

@@ -262,8 +262,12 @@ def _kernels(mu, b, L: int) -> Kernels:
     ring = [np.abs(a) ** 2 for a in amp]
     d1 = np.maximum(_driven(z1, l1, z1, l1, L).real, 0.0)
     d2 = np.maximum(_driven(z2, l2, z2, l2, L).real, 0.0)
-    cross = _driven(z1, l1, z2, l2, L)
-    # Cauchy-Schwarz |cross|^2 <= d1 d2 holds exactly; keep it against round-off (S stays definite)
-    bound = np.sqrt(d1 * d2)
-    cross = np.where(np.abs(cross) > bound, cross / np.maximum(np.abs(cross), 1e-300) * bound, cross)
+    cross = within_cauchy_schwarz(_driven(z1, l1, z2, l2, L), d1, d2)
     return Kernels(ring[0], ring[1], d1, d2, cross, amp[0] * amp[1].conj(), amp[0], amp[1])
+
+
+def within_cauchy_schwarz(cross, d1, d2):
+    """``cross`` shortened where |cross|^2 > d1 d2: that bound holds exactly for the cross term of
+    two driven kernels d1, d2; kept against round-off (S stays definite)."""
+    bound = np.sqrt(d1 * d2)
+    return np.where(np.abs(cross) > bound, cross / np.maximum(np.abs(cross), 1e-300) * bound, cross)
