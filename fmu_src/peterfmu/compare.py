@@ -478,17 +478,23 @@ class Problem:
 
         ub = [((lo - a) / (sc * sh), (hi - a) / (sc * sh)) for (lo, hi), a, sc, sh in zip(bounds, x0, scale, shrink)]
         v = np.zeros(len(names))
-        for _ in range(2):  # a restart drops a curvature model built far from the optimum
+        stationary = False
+        for attempt in range(2):  # a restart drops a curvature model built far from the optimum
             res = minimize(fg, v, jac=True, method="L-BFGS-B", bounds=ub,
-                           options=dict(maxiter=60, ftol=1e-3 / max(abs(f0), 1.0), gtol=1e-10))
+                           options=dict(maxiter=60, ftol=1e-3 / max(abs(f0), 1.0), gtol=GTOL))
+            if attempt == 0:
+                stationary = res.nit == 0 and _stationary_in_bounds(res.x, res.jac, ub)
             if not res.fun < fun:
                 break
             v, fun = res.x, res.fun
         u = v * shrink
-        if not fun < f0 - 1.0:
+        if not fun < f0 - 1.0 and not stationary:
             # no progress: far from any optimum the cold-start profile is too rough for a line
             # search (a misalignment on the right split circle but at the wrong azimuth); the
-            # derivative-free search copes
+            # derivative-free search copes. Not from a start where the gradient is zero or pushes
+            # every parameter against its bound (a loss at zero on a record without damping):
+            # there the simplex only confirms the start (it gained at most 0.001 on the benchmark
+            # record, at 93-209 cold fits each, a fifth of the diagnosis)
             u, fun = nelder_mead(lambda v: f(v), len(names), (1.0, 0.2), xatol=1e-3, fatol=0.05,
                                  maxfev=60 * len(names) + 20)
         f(u)  # leave the warm start at the chosen point
@@ -529,7 +535,7 @@ class Problem:
             before = best["fit"].loglike
             u = np.array([(best["fit"].parameters[n] - a) / sc for n, a, sc in zip(names, x0, scale)])
             minimize(fg, u, jac=True, method="L-BFGS-B", bounds=ub,
-                     options=dict(maxiter=80, ftol=1e-3 / max(abs(before), 1.0), gtol=1e-10))
+                     options=dict(maxiter=80, ftol=1e-3 / max(abs(before), 1.0), gtol=GTOL))
             if best["fit"].loglike < before + 0.01:
                 break
         return best["fit"]
@@ -543,6 +549,19 @@ class Problem:
     def evaluate(self, fit: Fit) -> "Comparison":
         """Error, its breakdown, and the lines of the data against the modes of the fitted model."""
         return _comparison(self, fit)
+
+
+GTOL = 1e-10
+"""Projected-gradient tolerance of the gradient searches [log-likelihood per search unit]."""
+
+
+def _stationary_in_bounds(x, g, bounds, gtol=GTOL) -> bool:
+    """Whether ``x`` is a stationary point of minimising with gradient ``g`` within ``bounds``:
+    every component of ``g`` is zero (below ``gtol``) or points out of a bound ``x`` sits on."""
+    lo, hi = np.array(bounds, float).T
+    g = np.asarray(g, float)
+    pushed = ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
+    return bool(np.all(pushed | (np.abs(g) <= gtol)))
 
 
 PRECONDITION_STEP = 1e-3

@@ -361,23 +361,20 @@ class Whittle:
         dchi = np.array([[-s_, -c / e], [e * c, -s_]])
         dpsi = np.array([[0 * c, 1j * s_ / e], [1j * e * s_, 0 * c]])
 
-        def build(coef, conj):
-            Dc = ker.amplitude[:, None, :] * m.vectors[None, :, :]
-            Di = ker.amplitude_image[:, None, :] * m.vectors.conj()[None, :, :]
-            nb, nc = Dc.shape[:2]
-            U = np.empty((nb, nc, 2 * len(lo)), complex)
-            Ui = np.empty_like(U)
-            for k, (i, j) in enumerate(zip(lo, hi)):
-                for col in range(2):
-                    U[:, :, 2 * k + col] = coef[0, col, k] * Dc[:, :, i] + coef[1, col, k] * Dc[:, :, j]
-                    Ui[:, :, 2 * k + col] = (np.conj(coef[0, col, k]) * Di[:, :, i]
-                                             + np.conj(coef[1, col, k]) * Di[:, :, j])
-            return U, Ui
+        # column 2 k + col of U is coef[0, col, k] D_i + coef[1, col, k] D_j for the pair k = (i, j)
+        Dc = ker.amplitude[:, None, :] * m.vectors[None, :, :]
+        Di = ker.amplitude_image[:, None, :] * m.vectors.conj()[None, :, :]
+        i2, j2 = np.repeat(lo, 2), np.repeat(hi, 2)
+        Dci, Dcj, Dii, Dij = Dc[:, :, i2], Dc[:, :, j2], Di[:, :, i2], Di[:, :, j2]
 
-        U, Ui = build(V, False)
+        def build(coef):
+            a, b = coef[0].T.ravel(), coef[1].T.ravel()
+            return a * Dci + b * Dcj, np.conj(a) * Dii + np.conj(b) * Dij
+
+        U, Ui = build(V)
         if not derivative:
             return members, U, Ui
-        (Uc, Uic), (Up, Uip) = build(dchi, False), build(dpsi, False)
+        (Uc, Uic), (Up, Uip) = build(dchi), build(dpsi)
         return members, U, Ui, (Uc, Up), (Uic, Uip)
 
     def parts(self, m: Modal, ker, nf: NuisanceFit, outer=None):
@@ -419,9 +416,12 @@ class Whittle:
             return ll, g
         rows = np.ones(len(dS), bool) if rows is None else np.asarray(rows, bool)
         J = Sinv[None] @ dS[rows]
-        Jf = J.reshape(len(J), -1)
+        # Re tr(J_k J_l) = Re sum J_k[b, i, j] J_l[b, j, i], as one real product: a complex pair
+        # (a, b) viewed as reals is [Re a, Im a] . [Re b, -Im b] (half the flops of the complex one)
+        Jr = J.reshape(len(J), -1).view(np.float64)
+        Tr = np.conj(J.transpose(0, 1, 3, 2)).reshape(len(J), -1).view(np.float64)
         F = np.zeros((len(dS), len(dS)))
-        F[np.ix_(rows, rows)] = self.weight * (Jf @ J.transpose(0, 1, 3, 2).reshape(len(J), -1).T).real
+        F[np.ix_(rows, rows)] = self.weight * (Jr @ Tr.T)
         noise_rows = np.flatnonzero(rows[k_noise]) + 2 * nm
         F[noise_rows, noise_rows] += self.weight * self.n_rest
         return ll, g, F
