@@ -230,8 +230,9 @@ class Problem:
             md = self.modal(effects, params)
             # the full fit from this model's own line-core fit: the full nuisance problem has local
             # optima a cold start falls into
+            own = start is None
             start = start if start is not None else self.profile(effects, params, core=True)[1]
-            nf = self.whittle.fit_nuisance(md, start=start)
+            nf = self.whittle.fit_nuisance(md, start=start, retry=not own)
         return nf.loglike, nf
 
     @contextmanager
@@ -275,14 +276,16 @@ class Problem:
                 search[n] = (v0[n] * 0.7, v0[n] * 1.4)
         return search
 
-    def _starts(self, effects, names, base_params, limit=2):
+    def _starts(self, effects, names, base_params, limit=2, near=None):
         """Starting points: a grid over the searched parameters (:meth:`_ranges`) ranked by
-        :meth:`line_mismatch`, the defaults for the rest."""
+        :meth:`line_mismatch`, the defaults for the rest. ``near``: values of ``names`` found
+        before (the candidate's fit alone): the first start, and grid points the line positions
+        cannot choose among are not ranked by the likelihood (that ranking chose ``near``)."""
         effs = resolve(effects)
         search = self._ranges(effects, names, base_params)
         v0 = self.values(effects, base_params).values
         if not search:
-            return [dict(base_params)]
+            return [{**base_params, **(near or {})}]
         readout = all(e.readout_only for e in effs) and effs
         n_axis = {1: 121, 2: 13}.get(len(search), 7) if not readout else {1: 9, 2: 5}.get(len(search), 3)
         axes = {k: np.unique(np.r_[np.linspace(lo, hi, n_axis), v0[k]]) for k, (lo, hi) in search.items()}
@@ -297,7 +300,7 @@ class Problem:
                           float(np.sum(((np.array(list(p.values())) - x_def) / span) ** 2)), i)
                          for i, p in enumerate(pts)))
         good = [i for sc, _, i in scored if np.isfinite(sc) and sc <= scored[0][0] + 0.5]
-        if len(good) > 1:
+        if len(good) > 1 and near is None:
             # the line positions cannot choose among these (e.g. a direction): the likelihood does
             pick = [good[j] for j in np.unique(np.linspace(0, len(good) - 1, min(len(good), 60)).astype(int))]
             lik = []
@@ -309,15 +312,16 @@ class Problem:
             order = [i for _, i in sorted(lik)] + [i for i in good if i not in pick]
         else:
             order = [i for sc, _, i in scored if np.isfinite(sc)]
-        out = []
+        out = [] if near is None else [{**base_params, **near}]
         for i in order:
             p = {**base_params, **pts[i]}
             if all(any(abs(p[k] - q[k]) > (search[k][1] - search[k][0]) / 6 for k in search) for q in out):
                 out.append(p)
             if len(out) >= limit:
                 break
-        if not readout:
-            out = [self._match_lines(effects, p, search) for p in out]
+        if not readout:  # (``near`` is an optimum already)
+            first = 0 if near is None else 1
+            out = out[:first] + [self._match_lines(effects, p, search) for p in out[first:]]
         return out or [dict(base_params)]
 
     def _match_lines(self, effects, p, search):
@@ -340,9 +344,10 @@ class Problem:
         u, fun = nelder_mead(f, len(keys), (1.0, 0.1), xatol=1e-3, fatol=1e-5, maxfev=100 * len(keys))
         return {**p, **dict(zip(keys, x0 + u * scale))} if fun < f0 else p
 
-    def fit(self, effects, names, fixed=None, limit=2) -> Fit:
+    def fit(self, effects, names, fixed=None, limit=2, near=None) -> Fit:
         """Maximise the profile likelihood over the parameters ``names`` with ``effects`` in the model
-        (``fixed``: values of earlier fits kept)."""
+        (``fixed``: values of earlier fits kept; ``near``: values of ``names`` found before, the
+        first start, see :meth:`_starts`)."""
         effects = tuple(effects)
         fixed = dict(fixed or {})
         if not names:
@@ -358,7 +363,7 @@ class Problem:
             lo, hi = searched[names[0]]
             scale = np.array([(hi - lo) / 120])
         best = None
-        starts = self._starts(effects, names, fixed, limit)
+        starts = self._starts(effects, names, fixed, limit, near)
         rematched = False
         for start in starts:  # (the list may grow by one: see the end of the loop)
             x0 = np.array([start.get(n, v0[n]) for n in names])

@@ -82,6 +82,12 @@ def _no_worse(fit: Fit, reference: Fit, c) -> Fit:
                reference.loglike, reference.nuisance, fit.n_fitted)
 
 
+def _near(fit: Fit, names):
+    """The values of ``names`` in ``fit``, or None where the fit failed (NaN)."""
+    near = {n: float(fit.parameters[n]) for n in names}
+    return near if all(np.isfinite(v) for v in near.values()) else None
+
+
 def _default(name, fit):
     from .effects import CATALOGUE
     from .parameters import PARAMETERS
@@ -151,10 +157,10 @@ _PROBLEM = None
 
 
 def _fit_job(job):
-    effects, names, fixed, score = job
+    effects, names, fixed, near, score = job
     t0 = time.perf_counter()
     try:
-        fit = _PROBLEM.fit(effects, names, fixed=fixed)
+        fit = _PROBLEM.fit(effects, names, fixed=fixed, near=near)
     except (np.linalg.LinAlgError, ParameterError):
         # the candidate's model went numerically singular (a spectral matrix lost definiteness):
         # it counts as no improvement (_no_worse puts the reference model in its place)
@@ -166,7 +172,7 @@ def _fit_job(job):
 
 
 def _map_fits(pb, jobs, workers, score=True, cost=None):
-    """Fit the jobs (effects, names, fixed), in ``workers`` forked processes when > 1, the most
+    """Fit the jobs (effects, names, fixed, near), in ``workers`` forked processes when > 1, the most
     costly first (``cost``: an estimate per job), so that no long fit starts last; results in the
     order of ``jobs``."""
     global _PROBLEM
@@ -220,7 +226,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
     baseline = Step("baseline", base_cmp.error, {}, base_fit.loglike)
     say(f"baseline: error {baseline.error:.4g}")
     singles = []
-    jobs = [(c.effects, c.fit, None) for c in cands]
+    jobs = [(c.effects, c.fit, None, None) for c in cands]
     base_missing = [u["frequency_hz"] for u in base_cmp.unexplained()]
     seconds = {}  # each candidate's first fit: the cost estimate of its later ones
     # (first fits: the more parameters, the longer the search)
@@ -244,8 +250,12 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         if step == 0:
             trials = [(c, fit, st.error) for c, fit, st in remaining]
         else:
-            jobs = [(tuple(dict.fromkeys(current.effects + c.effects)), c.fit, current.parameters)
-                    for c, _, _ in remaining]
+            # each refit starts from the candidate's own fit alone (effects have mostly been
+            # separable: on the bundled story the lever coupling's optimum after the anisotropy
+            # is its own to 1e-4) and from the grid's best point for the line positions; the
+            # likelihood no longer ranks grid points those cannot choose among (up to 60 cold fits)
+            jobs = [(tuple(dict.fromkeys(current.effects + c.effects)), c.fit, current.parameters,
+                     _near(fit, c.fit)) for c, fit, _ in remaining]
             trials = []
             cost = [seconds.get(c.name, 0.0) for c, _, _ in remaining]
             for (c, _, _), (fit, err, *_) in zip(remaining, _map_fits(pb, jobs, workers, cost=cost)):

@@ -489,10 +489,13 @@ class Whittle:
             p[st] = np.exp(LOG_FLOOR)
         return np.log(p), np.log(s2), np.log(noise)
 
-    def fit_nuisance(self, m: Modal, start=None, tol: float = 1e-3, noise=None) -> NuisanceFit:
+    def fit_nuisance(self, m: Modal, start=None, tol: float = 1e-3, noise=None, retry=True) -> NuisanceFit:
         """Maximise the likelihood over the nuisance parameters (L-BFGS-B in their logs); with
         ``noise`` (log sensor noise) given, over the modes' parameters only. ``start``: a
-        :class:`NuisanceFit` (of this or a similar model) or None."""
+        :class:`NuisanceFit` (of this or a similar model) or None. ``retry``: with a start in which
+        some mode's power sits far below its own estimate, fit once more with those raised and
+        keep the better (for a start from another model; a start from this model's own line-core
+        fit left them there itself)."""
         ker = self.kernels(m)
         ip, is2, inoise = self.initial(m, ker)
         npair = self.pairs(m).shape[1]
@@ -508,9 +511,12 @@ class Whittle:
                             start.log_noise if noise is None else np.asarray(noise), start.phase, pair)
         try:
             fit = self._fit(m, ker, x, tol, fixed_noise=noise is not None)
-            if start is not None and np.any(start.log_p < ip - 3.0):
-                # a mode whose power sat at the floor in the start has no gradient to leave it
-                # (d/dlog p ~ p): try again with no mode far below its own estimate, keep the better
+            if retry and start is not None and np.any(start.log_p < ip - 3.0):
+                # a mode whose power sat at the floor in a start from another model may be needed
+                # here: try again with no mode far below its own estimate, keep the better (the
+                # fit of a model from its own line-core fit gained at most 3.3 from it, and mostly
+                # +-0.005, in 90 fits of the benchmark record and the bundled story: it doubled the
+                # cost of every full-band fit)
                 x = NuisanceFit(0.0, np.maximum(start.log_p, ip - 3.0), np.maximum(start.log_s2, ip - 17.0),
                                 x.log_noise, x.phase, x.pair)
                 other = self._fit(m, ker, x, tol, fixed_noise=noise is not None)
@@ -519,7 +525,7 @@ class Whittle:
         except np.linalg.LinAlgError:
             if start is None:
                 raise
-            return self.fit_nuisance(m, None, tol, noise)  # the warm start did not suit this model
+            return self.fit_nuisance(m, None, tol, noise, retry)  # the warm start did not suit this model
 
     def _fit(self, m, ker, x0: "NuisanceFit", tol, fixed_noise):
         """Fisher scoring with Levenberg-Marquardt damping in the log parameters, within bounds.

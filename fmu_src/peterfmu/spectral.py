@@ -177,15 +177,19 @@ def _hann_terms(z, L):
     return A, A.sum(axis=-1), theta
 
 
-def _driven(z1, z1_last, z2, z2_last, L):
+def _driven(z1, z1_last, z2, z2_last, L, hann=None):
     """sum_{n=1}^{L-1} H_n(z1) conj(H_n(z2)), H_n(z) = sum_{s>=0} w_{n+s} z^s (the windowed response,
     at the end of the segment, to a unit innovation entering after sample n-1); z_last = z^(L-1).
-    Powers of z theta_k reduce to z^(L-1) theta_k^-1 because theta_k^L = 1."""
-    A1, S1, theta = _hann_terms(z1, L)
-    A2, S2, _ = _hann_terms(z2, L)
+    Powers of z theta_k reduce to z^(L-1) theta_k^-1 because theta_k^L = 1. ``hann``: the
+    :func:`_hann_terms` of z1 and of z2, if computed already."""
+    (A1, S1, theta), (A2, S2, _) = hann or (_hann_terms(z1, L), _hann_terms(z2, L))
     t1 = L * np.sum(A1 * A2.conj(), axis=-1) - S1 * S2.conj()
     t2 = S2.conj() * np.sum(A1 * _geo((z2[..., None] * theta).conj(), (z2_last[..., None] / theta).conj(), L), axis=-1)
-    t3 = S1 * np.sum(A2 * _geo((z1[..., None] * theta).conj(), (z1_last[..., None] / theta).conj(), L), axis=-1).conj()
+    if z1 is z2 and z1_last is z2_last:  # |H_n(z)|^2: the third term is the second's conjugate
+        t3 = t2.conj()
+    else:
+        t3 = S1 * np.sum(A2 * _geo((z1[..., None] * theta).conj(), (z1_last[..., None] / theta).conj(), L),
+                         axis=-1).conj()
     t4 = S1 * S2.conj() * _geo(z1 * z2.conj(), z1_last * z2_last.conj(), L)
     return t1 - t2 - t3 + t4
 
@@ -258,11 +262,12 @@ def _kernels(mu, b, L: int) -> Kernels:
     rot_last = np.exp(-2j * np.pi * b * ((L - 1) / L))  # = exp(2 pi i b / L) for integer bins
     z1, z2 = mu * rot, mu.conj() * rot
     l1, l2 = mu ** (L - 1) * rot_last, mu.conj() ** (L - 1) * rot_last
-    amp = [(1.0 - z * zl) * _hann_terms(z, L)[1] for z, zl in ((z1, l1), (z2, l2))]
+    h1, h2 = _hann_terms(z1, L), _hann_terms(z2, L)
+    amp = [(1.0 - z * zl) * h[1] for z, zl, h in ((z1, l1, h1), (z2, l2, h2))]
     ring = [np.abs(a) ** 2 for a in amp]
-    d1 = np.maximum(_driven(z1, l1, z1, l1, L).real, 0.0)
-    d2 = np.maximum(_driven(z2, l2, z2, l2, L).real, 0.0)
-    cross = within_cauchy_schwarz(_driven(z1, l1, z2, l2, L), d1, d2)
+    d1 = np.maximum(_driven(z1, l1, z1, l1, L, (h1, h1)).real, 0.0)
+    d2 = np.maximum(_driven(z2, l2, z2, l2, L, (h2, h2)).real, 0.0)
+    cross = within_cauchy_schwarz(_driven(z1, l1, z2, l2, L, (h1, h2)), d1, d2)
     return Kernels(ring[0], ring[1], d1, d2, cross, amp[0] * amp[1].conj(), amp[0], amp[1])
 
 
