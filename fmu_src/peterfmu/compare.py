@@ -199,7 +199,8 @@ class Problem:
             core[max(k - CORE_HALO, 0):max(k + CORE_HALO + 1, 0)] = True
         self.core = Whittle(self.spectra, core)
         self.noise = np.log(self.floor / self.spectra.window_power)
-        nf = self.whittle.fit_nuisance(base, start=self.core.fit_nuisance(base, noise=self.noise, tol=1e-2))
+        nf = self.whittle.fit_nuisance(base, start=self.core.fit_nuisance(base, noise=self.noise, tol=1e-2),
+                                       retry=False)
         self._start = nf
         self.noise = nf.log_noise
         self._core_profiles = {}  # (effects, parameters) -> cold line-core nuisance fit (see profile)
@@ -392,7 +393,9 @@ class Problem:
                                      maxfev=60 * len(names) + 20)
                 f(u)  # leave the warm start at the chosen point
             else:
-                u, fun = self._gradient_search(effects, names, fixed, x0, scale, bounds, f, warm)
+                # (no simplex after a search from ``near`` that made no progress: an optimum already)
+                u, fun = self._gradient_search(effects, names, fixed, x0, scale, bounds, f, warm,
+                                               fallback=near is None or start is not starts[0])
             if warm["x"] is not None and (best is None or fun < best[0]):
                 best = (fun, dict(zip(names, x0 + u * scale)), warm["x"])
             if start is starts[-1] and best is not None and not rematched:
@@ -449,10 +452,11 @@ class Problem:
                 g[i] = (ll0 - down) / h[i]
         return g
 
-    def _gradient_search(self, effects, names, fixed, x0, scale, bounds, f, warm):
+    def _gradient_search(self, effects, names, fixed, x0, scale, bounds, f, warm, fallback=True):
         """L-BFGS-B on the line-core profile likelihood with envelope gradients
         (:meth:`envelope_gradient`), in the units ``scale`` from ``x0`` (``f`` takes those units),
-        each shrunk to one unit of curvature where the profile is far sharper than that at ``x0``."""
+        each shrunk to one unit of curvature where the profile is far sharper than that at ``x0``;
+        Nelder-Mead where it made no progress (``fallback``)."""
         h = 1e-4 * scale
         fun = f0 = f(np.zeros(len(names)))
         # precondition: a sensor tilt of 1e-6 rad puts the swing into z, so the profile is 1e8 times
@@ -493,7 +497,7 @@ class Problem:
                 break
             v, fun = res.x, res.fun
         u = v * shrink
-        if not fun < f0 - 1.0 and not stationary:
+        if fallback and not fun < f0 - 1.0 and not stationary:
             # no progress: far from any optimum the cold-start profile is too rough for a line
             # search (a misalignment on the right split circle but at the wrong azimuth); the
             # derivative-free search copes. Not from a start where the gradient is zero or pushes
