@@ -330,3 +330,38 @@ def test_curvature_beside_a_bound_keeps_its_cross_term():
 
     H = curvature(f, np.zeros(2), np.array([1e-3, 1e-3]))
     assert np.allclose(H, H_true, rtol=1e-9, atol=0), H
+
+
+def test_fisher_information_is_the_trace_of_the_derivatives_through_the_inverse(record):
+    """Whittle.loglike's Fisher information, one real matrix product since 2026-12-16, equals the
+    definition F_kl = (nu / c) sum_b Re tr(S^-1 dS_k S^-1 dS_l), plus (nu / c) n_rest on the
+    sensor-noise diagonal for the noise-only bins, summed here directly (1e-9 of the largest entry:
+    both are exact up to the round-off of sums over ~1 900 bins, 1.3e-10 here, as for the complex
+    product used before)."""
+    s = cross_spectra(record.outputs, 25.0, OUTPUTS)
+    md = modal(assemble("single"), s, list(range(6)))
+    w = Whittle(s, active_bins(s, md.freqs_hz))
+    ker = w.kernels(md)
+    nf = w.fit_nuisance(md)
+    _, _, F = w.loglike(md, ker, nf, fisher=True)
+    _, _, Sinv = w.parts(md, ker, nf)
+    dS = w.derivatives(md, ker, nf)
+    J = Sinv[None] @ dS
+    direct = w.weight * np.einsum("kbij,lbji->kl", J, J).real
+    nm, nc = len(md.poles), len(s.channels)
+    direct[2 * nm + np.arange(nc), 2 * nm + np.arange(nc)] += w.weight * w.n_rest
+    assert np.allclose(F, direct, rtol=0, atol=1e-9 * np.max(np.abs(direct)))
+
+
+@pytest.mark.parametrize("x, g, stationary", [
+    ([0.0, 0.3], [2.0, 0.0], True),      # at the lower bound, pushed out of it; flat inside
+    ([1.0, 0.3], [-2.0, 0.0], True),     # at the upper bound, pushed out of it
+    ([0.0, 0.3], [-2.0, 0.0], False),    # at the lower bound, but the descent leads inside
+    ([0.5, 0.3], [0.0, 1e-3], False),    # inside, with a slope
+])
+def test_a_search_start_is_stationary_only_where_every_slope_pushes_against_a_bound(x, g, stationary):
+    """compare._stationary_in_bounds decides whether a gradient search that stopped at once needs the
+    Nelder-Mead fallback (minimising, bounds [0, 1] on both parameters): only where each gradient
+    component is zero (below GTOL) or points out of a bound the start sits on is it skipped."""
+    from peterfmu.compare import _stationary_in_bounds
+    assert _stationary_in_bounds(np.array(x), np.array(g), [(0.0, 1.0), (0.0, 1.0)]) is stationary
