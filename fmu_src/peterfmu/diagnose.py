@@ -84,7 +84,7 @@ def _no_worse(fit: Fit, reference: Fit, c) -> Fit:
 
 def _near(fit: Fit, names):
     """The values of ``names`` in ``fit``, or None where the fit failed (NaN)."""
-    near = {n: float(fit.parameters[n]) for n in names}
+    near = _fitted(fit, names)
     return near if all(np.isfinite(v) for v in near.values()) else None
 
 

@@ -177,12 +177,12 @@ def _hann_terms(z, L):
     return A, A.sum(axis=-1), theta
 
 
-def _driven(z1, z1_last, z2, z2_last, L, hann=None):
+def _driven(z1, z1_last, z2, z2_last, L, hann):
     """sum_{n=1}^{L-1} H_n(z1) conj(H_n(z2)), H_n(z) = sum_{s>=0} w_{n+s} z^s (the windowed response,
     at the end of the segment, to a unit innovation entering after sample n-1); z_last = z^(L-1).
     Powers of z theta_k reduce to z^(L-1) theta_k^-1 because theta_k^L = 1. ``hann``: the
-    :func:`_hann_terms` of z1 and of z2, if computed already."""
-    (A1, S1, theta), (A2, S2, _) = hann or (_hann_terms(z1, L), _hann_terms(z2, L))
+    :func:`_hann_terms` of z1 and of z2."""
+    (A1, S1, theta), (A2, S2, _) = hann
     t1 = L * np.sum(A1 * A2.conj(), axis=-1) - S1 * S2.conj()
     t2 = S2.conj() * np.sum(A1 * _geo((z2[..., None] * theta).conj(), (z2_last[..., None] / theta).conj(), L), axis=-1)
     if z1 is z2 and z1_last is z2_last:  # |H_n(z)|^2: the third term is the second's conjugate
