@@ -323,6 +323,16 @@ class Problem:
         if not readout:  # (``near`` is an optimum already)
             first = 0 if near is None else 1
             out = out[:first] + [self._match_lines(effects, p, search) for p in out[first:]]
+            # grid points apart may move onto the same line positions (a misalignment's two starts
+            # came out 3e-4 grid steps apart): a second search from there repeats the first
+            # (280 cold fits, to the same optimum)
+            step = np.array([(hi - lo) / 120 for lo, hi in search.values()])
+            kept = []
+            for p in out:
+                x = np.array([p[k] for k in search])
+                if all(np.any(np.abs(x - np.array([q[k] for k in search])) > 0.01 * step) for q in kept):
+                    kept.append(p)
+            out = kept
         return out or [dict(base_params)]
 
     def _match_lines(self, effects, p, search):

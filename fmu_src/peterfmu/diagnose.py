@@ -157,7 +157,7 @@ _PROBLEM = None
 
 
 def _fit_job(job):
-    effects, names, fixed, near, score = job
+    effects, names, fixed, near, score, ref = job
     t0 = time.perf_counter()
     try:
         fit = _PROBLEM.fit(effects, names, fixed=fixed, near=near)
@@ -166,18 +166,20 @@ def _fit_job(job):
         # it counts as no improvement (_no_worse puts the reference model in its place)
         return Fit(tuple(effects), {**(fixed or {}), **{n: np.nan for n in names}}, -np.inf), np.nan, \
             time.perf_counter() - t0, []
-    cmp = _PROBLEM.evaluate(fit) if score else None
+    # (a fit below the reference model is replaced by it: its own score would be thrown away)
+    cmp = _PROBLEM.evaluate(fit) if score and fit.loglike >= ref else None
     err, missing = (cmp.error, [u["frequency_hz"] for u in cmp.unexplained()]) if cmp else (float("nan"), [])
     return fit, err, time.perf_counter() - t0, missing
 
 
-def _map_fits(pb, jobs, workers, score=True, cost=None):
+def _map_fits(pb, jobs, workers, score=True, cost=None, ref=-np.inf):
     """Fit the jobs (effects, names, fixed, near), in ``workers`` forked processes when > 1, the most
     costly first (``cost``: an estimate per job), so that no long fit starts last; results in the
-    order of ``jobs``."""
+    order of ``jobs``. Fits below the log-likelihood ``ref`` (the reference model's) are not
+    scored: their error is NaN."""
     global _PROBLEM
     _PROBLEM = pb
-    jobs = [(*j, score) for j in jobs]
+    jobs = [(*j, score, ref) for j in jobs]
     if workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
         order = np.argsort(-np.asarray(cost, float), kind="stable") if cost is not None else np.arange(len(jobs))
@@ -230,7 +232,8 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
     base_missing = [u["frequency_hz"] for u in base_cmp.unexplained()]
     seconds = {}  # each candidate's first fit: the cost estimate of its later ones
     # (first fits: the more parameters, the longer the search)
-    for c, (fit, err, secs, missing) in zip(cands, _map_fits(pb, jobs, workers, cost=[len(c.fit) for c in cands])):
+    done = _map_fits(pb, jobs, workers, cost=[len(c.fit) for c in cands], ref=base_fit.loglike)
+    for c, (fit, err, secs, missing) in zip(cands, done):
         seconds[c.name] = secs
         if fit.loglike < base_fit.loglike:  # the search ended below the baseline: the candidate is off
             fit, err, missing = _no_worse(fit, base_fit, c), baseline.error, base_missing
@@ -258,7 +261,8 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
                      _near(fit, c.fit)) for c, fit, _ in remaining]
             trials = []
             cost = [seconds.get(c.name, 0.0) for c, _, _ in remaining]
-            for (c, _, _), (fit, err, *_) in zip(remaining, _map_fits(pb, jobs, workers, cost=cost)):
+            done = _map_fits(pb, jobs, workers, cost=cost, ref=current.loglike)
+            for (c, _, _), (fit, err, *_) in zip(remaining, done):
                 if not fit.loglike >= current.loglike:
                     fit, err = _no_worse(fit, current, c), comparisons[-1].error
                 trials.append((c, fit, err))
