@@ -217,6 +217,24 @@ def test_a_ringdown_keeps_its_carried_in_power_free_and_a_stationary_line_does_n
         assert np.array_equal(held[:len(md.poles)], pb.whittle.stationary(md))
 
 
+def test_a_search_never_starts_twice_from_the_same_line_positions():
+    """Problem._starts: two grid points apart can be moved by the line matching onto the same
+    point. On this record (the anisotropy of the first test, seed 21) a misalignment's two starts
+    came out 3e-7 rad apart (3e-4 grid steps), and kappa_t's too, and each repeated its search (for
+    the misalignment 280 cold fits on the 25 Hz benchmark record, to the same optimum). Tolerance:
+    starts are distinct when they differ by more than 0.01 grid steps (1/120 of the search range)
+    in some parameter."""
+    from peterfmu.compare import Problem
+    pb = Problem(record(dict(aniso_eps=0.05, aniso_alpha=math.radians(-13)), ["swing_anisotropy"], seed=21))
+    for effects, names in ((("misalignment",), ("theta0", "eta0")), ((), ("kappa_t",))):
+        starts = pb._starts(effects, names, {})
+        step = np.array([(hi - lo) / 120 for lo, hi in pb._ranges(effects, names, {}).values()])
+        x = np.array([[s[n] for n in names] for s in starts])
+        for i in range(len(x)):
+            for j in range(i):
+                assert np.any(np.abs(x[i] - x[j]) > 0.01 * step), (names, x)
+
+
 def test_a_tie_of_an_exactly_degenerate_pair_names_the_usual_suspect():
     """kappa_t and I33 fix the torsion line only through sqrt(kappa_t / I33) (compare.EXACTLY_DEGENERATE):
     their fits tie to round-off, and the diagnosis names kappa_t (a fibre constant is the less well
