@@ -391,12 +391,14 @@ class Whittle:
         return ll, S, Sinv
 
     def loglike(self, m: Modal, ker, nf: NuisanceFit, grad=False, outer=None, fisher=False, rows=None,
-                parts=None):
+                parts=None, lazy=False):
         """Log-likelihood; with ``grad`` also its gradient in ``nf.vector()`` (the log powers, log
         noise, phase, pair); with ``fisher`` also the Fisher information in the same parameters,
         F_kl = (nu / c) sum_b Re tr(S^-1 dS_k S^-1 dS_l) (plus the noise-only bins' share), on the
         parameters ``rows`` (bool mask; default all) and zero elsewhere (a held sensor noise needs none).
-        ``parts``: :meth:`parts` at this ``nf`` already computed (a scoring step's accepted trial)."""
+        ``parts``: :meth:`parts` at this ``nf`` already computed (a scoring step's accepted trial).
+        ``lazy``: the Fisher information as a function that computes it when called (a scoring
+        step that ends the fit never needs it: a third of a full-band step's cost)."""
         outer = outer or self._outer(m)
         ll, S, Sinv = parts or self.parts(m, ker, nf, outer)
         if not (grad or fisher):
@@ -414,6 +416,12 @@ class Whittle:
         g[k_noise] -= self.weight * (self.n_rest - self.rest_diag / noise)
         if not fisher:
             return ll, g
+        if lazy:
+            return ll, g, lambda: self._fisher(dS, Sinv, rows, nm, k_noise)
+        return ll, g, self._fisher(dS, Sinv, rows, nm, k_noise)
+
+    def _fisher(self, dS, Sinv, rows, nm, k_noise):
+        """The Fisher information of :meth:`loglike` from its dS and S^-1."""
         rows = np.ones(len(dS), bool) if rows is None else np.asarray(rows, bool)
         J = Sinv[None] @ dS[rows]
         # Re tr(J_k J_l) = Re sum J_k[b, i, j] J_l[b, j, i], as one real product: a complex pair
@@ -424,7 +432,7 @@ class Whittle:
         F[np.ix_(rows, rows)] = self.weight * (Jr @ Tr.T)
         noise_rows = np.flatnonzero(rows[k_noise]) + 2 * nm
         F[noise_rows, noise_rows] += self.weight * self.n_rest
-        return ll, g, F
+        return F
 
     def derivatives(self, m: Modal, ker, nf: NuisanceFit, outer=None):
         """dS_b / dx_k for x = ``nf.vector()`` (shape (npar, nb, nc, nc)): what each nuisance
@@ -436,7 +444,7 @@ class Whittle:
         nm, nc = len(m.poles), m.vectors.shape[0]
         nb = ker.ringdown.shape[0]
         p, s2 = np.exp(nf.log_p), np.exp(nf.log_s2)
-        members, U, Ui = self._latent(m, ker, nf)
+        members, U, Ui, dU, dUi = self._latent(m, ker, nf, derivative=True)
         npair = len(members) // 2
         solo = np.ones(nm)
         solo[members] = 0.0
@@ -464,7 +472,6 @@ class Whittle:
 
             pm = p[members][:, None, None]
             out[members] += pm * (outer_cols(U, U) + outer_cols(Ui, Ui))
-            _, _, _, dU, dUi = self._latent(m, ker, nf, derivative=True)
             for t in range(2):  # chi, psi: S gains sum_k p_k (u_k u_k^H + u'_k u'_k^H)
                 X = (pm * (outer_cols(dU[t], U) + outer_cols(dUi[t], Ui))).reshape(-1, nb, nc, nc)
                 X = X + np.conj(np.swapaxes(X, -1, -2))
@@ -575,14 +582,16 @@ class Whittle:
 
         def scored(x):
             parts = last["parts"] if "x" in last and np.array_equal(last["x"], x) else None
-            ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True, rows=free, parts=parts)
+            ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True, rows=free, parts=parts,
+                                    lazy=True)
             jac = np.where(lin, np.exp(x), 1.0)  # dz/dx
-            return ll, g / jac, F / np.outer(jac, jac)
+            return ll, g / jac, lambda: F() / np.outer(jac, jac)  # (F only if the fit goes on)
 
         z = np.where(lin, np.exp(x), x)
         ll, g, F = scored(x)
         lam = 1e-3
         for self.iterations in range(1, SCORING_STEPS + 1):
+            F = F()
             # parameters held at a bound by their gradient, or that the data do not see, stay put
             k = free & ~(((z <= zlo) & (g < 0)) | ((z >= zhi) & (g > 0))) & (np.diag(F) > np.where(lin, 0.0, UNSEEN))
             Fk = F[np.ix_(k, k)]
