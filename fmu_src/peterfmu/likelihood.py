@@ -423,11 +423,12 @@ class Whittle:
     def _fisher(self, dS, Sinv, rows, nm, k_noise):
         """The Fisher information of :meth:`loglike` from its dS and S^-1."""
         rows = np.ones(len(dS), bool) if rows is None else np.asarray(rows, bool)
-        J = Sinv[None] @ dS[rows]
+        J = Sinv[None] @ (dS if rows.all() else dS[rows])
         # Re tr(J_k J_l) = Re sum J_k[b, i, j] J_l[b, j, i], as one real product: a complex pair
         # (a, b) viewed as reals is [Re a, Im a] . [Re b, -Im b] (half the flops of the complex one)
         Jr = J.reshape(len(J), -1).view(np.float64)
-        Tr = np.conj(J.transpose(0, 1, 3, 2)).reshape(len(J), -1).view(np.float64)
+        # (written in C order at once: the transposed view's conjugate was copied a second time)
+        Tr = np.conj(J.transpose(0, 1, 3, 2), order="C").reshape(len(J), -1).view(np.float64)
         F = np.zeros((len(dS), len(dS)))
         F[np.ix_(rows, rows)] = self.weight * (Jr @ Tr.T)
         noise_rows = np.flatnonzero(rows[k_noise]) + 2 * nm
