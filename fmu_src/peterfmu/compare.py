@@ -313,10 +313,15 @@ class Problem:
             order = [i for _, i in sorted(lik)] + [i for i in good if i not in pick]
         else:
             order = [i for sc, _, i in scored if np.isfinite(sc)]
+
+        def apart(p, others, gap):  # p differs from each of others by more than gap[k] in some k
+            return all(any(abs(p[k] - q[k]) > gap[k] for k in search) for q in others)
+
         out = [] if near is None else [{**base_params, **near}]
+        spread = {k: (hi - lo) / 6 for k, (lo, hi) in search.items()}
         for i in order:
             p = {**base_params, **pts[i]}
-            if all(any(abs(p[k] - q[k]) > (search[k][1] - search[k][0]) / 6 for k in search) for q in out):
+            if apart(p, out, spread):
                 out.append(p)
             if len(out) >= limit:
                 break
@@ -325,12 +330,11 @@ class Problem:
             out = out[:first] + [self._match_lines(effects, p, search) for p in out[first:]]
             # grid points apart may move onto the same line positions (a misalignment's two starts
             # came out 3e-4 grid steps apart): a second search from there repeats the first
-            # (280 cold fits, to the same optimum)
-            step = np.array([(hi - lo) / 120 for lo, hi in search.values()])
+            # (280 cold fits, to the same optimum); distinct: 0.01 grid steps apart
+            same = {k: 0.01 * ((hi - lo) / 120) for k, (lo, hi) in search.items()}
             kept = []
             for p in out:
-                x = np.array([p[k] for k in search])
-                if all(np.any(np.abs(x - np.array([q[k] for k in search])) > 0.01 * step) for q in kept):
+                if apart(p, kept, same):
                     kept.append(p)
             out = kept
         return out or [dict(base_params)]

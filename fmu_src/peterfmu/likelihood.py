@@ -583,16 +583,16 @@ class Whittle:
 
         def scored(x):
             parts = last["parts"] if "x" in last and np.array_equal(last["x"], x) else None
-            ll, g, F = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True, rows=free, parts=parts,
-                                    lazy=True)
+            ll, g, fisher = self.loglike(m, ker, x0.with_vector(x), outer=outer, fisher=True, rows=free,
+                                         parts=parts, lazy=True)
             jac = np.where(lin, np.exp(x), 1.0)  # dz/dx
-            return ll, g / jac, lambda: F() / np.outer(jac, jac)  # (F only if the fit goes on)
+            return ll, g / jac, lambda: fisher() / np.outer(jac, jac)  # (computed only if the fit goes on)
 
         z = np.where(lin, np.exp(x), x)
-        ll, g, F = scored(x)
+        ll, g, fisher = scored(x)
         lam = 1e-3
         for self.iterations in range(1, SCORING_STEPS + 1):
-            F = F()
+            F = fisher()
             # parameters held at a bound by their gradient, or that the data do not see, stay put
             k = free & ~(((z <= zlo) & (g < 0)) | ((z >= zhi) & (g > 0))) & (np.diag(F) > np.where(lin, 0.0, UNSEEN))
             Fk = F[np.ix_(k, k)]
@@ -616,7 +616,7 @@ class Whittle:
                 break
             gain, z = ll_t - ll, trial
             x = to_x(z)
-            ll, g, F = scored(x)
+            ll, g, fisher = scored(x)
             lam = max(lam / 10.0, 1e-9)
             if TRACE:
                 print(self.iterations, ll, gain, lam, float(step @ g))
