@@ -332,12 +332,13 @@ def test_curvature_beside_a_bound_keeps_its_cross_term():
     assert np.allclose(H, H_true, rtol=1e-9, atol=0), H
 
 
-def test_fisher_information_is_the_trace_of_the_derivatives_through_the_inverse(record):
+def test_fisher_information_is_the_trace_of_the_derivatives_through_the_inverse(record, monkeypatch):
     """Whittle.loglike's Fisher information, one real matrix product since 2026-12-16, equals the
     definition F_kl = (nu / c) sum_b Re tr(S^-1 dS_k S^-1 dS_l), plus (nu / c) n_rest on the
     sensor-noise diagonal for the noise-only bins, summed here directly (1e-9 of the largest entry:
     both are exact up to the round-off of sums over ~1 900 bins, 1.3e-10 here, as for the complex
-    product used before)."""
+    product used before). The numpy path (the native one is compared with it below)."""
+    monkeypatch.setenv("PETERFMU_NATIVE", "0")
     s = cross_spectra(record.outputs, 25.0, OUTPUTS)
     md = modal(assemble("single"), s, list(range(6)))
     w = Whittle(s, active_bins(s, md.freqs_hz))
@@ -351,6 +352,54 @@ def test_fisher_information_is_the_trace_of_the_derivatives_through_the_inverse(
     nm, nc = len(md.poles), len(s.channels)
     direct[2 * nm + np.arange(nc), 2 * nm + np.arange(nc)] += w.weight * w.n_rest
     assert np.allclose(F, direct, rtol=0, atol=1e-9 * np.max(np.abs(direct)))
+
+
+@pytest.mark.parametrize("model, effect, params", [
+    ("single", (), {}), ("single", ("swing_anisotropy",), {"aniso_eps": 0.05, "aniso_alpha": -0.2}),
+    ("single", ("swing_anisotropy",), {"aniso_eps": 0.001, "aniso_alpha": 0.3}),
+    ("single", ("damping",), {"loss_swing": 0.003, "loss_bounce": 0.01}), ("double", (), {})])
+def test_native_likelihood_equals_the_numpy_one(record, monkeypatch, model, effect, params):
+    """The C loop over bins (peterfmu.fastlik, S = V M V^H from M's entries, Cholesky, K_k =
+    L^-1 dS_k L^-H) gives the numpy path's log-likelihood, gradient and Fisher information: the ideal
+    pendulum (a degenerate swing pair), an anisotropy that splits the pair apart and one that keeps it
+    paired, damped modes (stationary starts), the double pendulum's eight modes, at a nuisance moved off its optimum (phases, pair angles
+    random). Tolerances: the log-likelihood 1e-8 relative (S's condition number reaches 2.5e11 there:
+    numpy's inverse, its solve and a Cholesky solve differ among themselves by 1e-8, the two paths
+    by 1.2e-9 at most); the Fisher information 1e-6 of its largest entry (measured 1e-7 on the pair's
+    angle, which the numpy path gets through the explicit inverse, round-off ~ cond eps); the
+    gradient 3e-5 of its largest component (where S spans 13 decades, components whose
+    terms cancel are round-off in both paths: measured 5e-6, central differences agree with neither
+    better)."""
+    from peterfmu import fastlik
+    from peterfmu.effects import resolve
+    if fastlik.native() is None:
+        pytest.skip("no C compiler: the numpy path is the only one")
+    s = cross_spectra(record.outputs, 25.0, OUTPUTS)
+    md = modal(assemble(model, _values(model, effect, params), resolve(effect)), s, list(range(6)))
+    rng = np.random.default_rng(7)
+    for active in (active_bins(s, md.freqs_hz), np.abs(s.freqs - 0.5705) < 0.02):
+        w = Whittle(s, active)
+        ker = w.kernels(md)
+        monkeypatch.setenv("PETERFMU_NATIVE", "0")
+        nf = w.fit_nuisance(md)
+        nf = nf.with_vector(nf.vector() + rng.normal(0.0, 0.3, len(nf.vector())))
+        ll0, g0, F0 = w.loglike(md, ker, nf, fisher=True)
+        monkeypatch.setenv("PETERFMU_NATIVE", "1")
+        ll1, g1, F1 = w.loglike(md, ker, nf, fisher=True)
+        assert w.parts(md, ker, nf)[0] == ll1
+        assert ll1 == pytest.approx(ll0, rel=1e-8, abs=0)
+        assert np.allclose(g1, g0, rtol=0, atol=3e-5 * np.max(np.abs(g0)))
+        assert np.allclose(F1, F0, rtol=0, atol=1e-6 * np.max(np.abs(F0)))
+        rows = rng.random(len(g0)) < 0.6  # on some parameters only (as a fit with some held): those, zero elsewhere
+        _, g2, F2 = w.loglike(md, ker, nf, fisher=True, rows=rows)
+        assert np.array_equal(g2 == 0, ~rows | (g0 == 0)) and np.allclose(g2[rows], g1[rows], rtol=1e-12, atol=0)
+        assert np.allclose(F2, np.where(np.outer(rows, rows), F1, 0.0), rtol=1e-12, atol=0)
+
+
+def _values(model, effect, params):
+    from peterfmu.effects import resolve
+    from peterfmu.parameters import Values
+    return Values(model, params, extra=tuple(r for e in resolve(effect) for r in e.params))
 
 
 @pytest.mark.parametrize("x, g, stationary", [

@@ -23,6 +23,7 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.special import digamma
 
+from . import fastlik
 from .spectral import Spectra, apparent_hz, mode_kernels, within_cauchy_schwarz
 
 BIN_CORRELATION = 1.0 + 2.0 * (4.0 / 9.0 + 1.0 / 36.0)
@@ -377,9 +378,120 @@ class Whittle:
         (Uc, Uic), (Up, Uip) = build(dchi), build(dpsi)
         return members, U, Ui, (Uc, Up), (Uic, Uip)
 
+    def _entries(self, m: Modal, ker, nf: NuisanceFit, derivative=False):
+        """S_b = V M_b V^H as the basis V = (c_1..c_m, conj(c_1)..conj(c_m), unit vectors of the
+        channels) and the nonzero entries (row, column, value per bin) of M_b, term by term as in
+        :meth:`expected`; with ``derivative`` also those of dM_b / dx_k, each with its parameter k,
+        as in :meth:`derivatives` (for the native likelihood, :mod:`peterfmu.fastlik`)."""
+        nm, nc = len(m.poles), m.vectors.shape[0]
+        nb = ker.ringdown.shape[0]
+        lo, hi = self.pairs(m)
+        npair = lo.size
+        key = ("entries", self.s.df)
+        if key not in m.cache:
+            m.cache[key] = self._entry_index(m, lo, hi)
+        V, members, (mr, mc), (dk, dr, dc), order = m.cache[key]
+        p, s2 = np.exp(nf.log_p), np.exp(nf.log_s2)
+        solo = np.ones(nm)
+        solo[members] = 0.0
+        r, dr_du, dr_dv = _coherent(p, nf.phase)
+        ps = p * solo
+        rc = ker.ringdown_cross
+        noise = np.exp(nf.log_noise) * self.wp
+        n4, q = 4 * nm, 16 * npair
+        M = np.empty((nb, n4 + nc + q), complex)
+        M[:, :nm] = ker.ringdown * ps + ker.driven * s2            # c c^H
+        M[:, nm:2 * nm] = ker.ringdown_image * ps + ker.driven_image * s2   # conj(c) c^T
+        np.add(ker.cross * (m.kappa * s2), rc * r, out=M[:, 2 * nm:3 * nm])   # c c^T
+        np.conj(M[:, 2 * nm:3 * nm], out=M[:, 3 * nm:n4])
+        M[:, n4:n4 + nc] = noise
+        if npair:
+            chi, psi = nf.pair
+            c_, s_, e = np.cos(chi), np.sin(chi), np.exp(1j * psi)
+            pc = p[members]
+            if not hasattr(ker, "pair_amplitudes"):  # (kept with the kernels: the same for every nuisance)
+                i2, j2 = np.repeat(lo, 2), np.repeat(hi, 2)
+                D, Di = ker.amplitude, ker.amplitude_image
+                ker.pair_amplitudes = np.stack([D[:, i2], D[:, j2], Di[:, i2], Di[:, j2]])
+            DD = ker.pair_amplitudes
+
+            def latent(coef):
+                """Column 2 k + col of pair k's latent vectors, a D_i c_i + b D_j c_j, and their mirror,
+                conj(a) D'_i conj(c_i) + conj(b) D'_j conj(c_j): the four coefficients (4, nb, 2 npair)."""
+                a, b = coef[0].T.ravel(), coef[1].T.ravel()
+                return DD * np.array([a, b, np.conj(a), np.conj(b)])[:, None, :]
+
+            X, Y = [0, 0, 1, 1, 2, 2, 3, 3], [0, 1, 0, 1, 2, 3, 2, 3]  # (i, i), (i, j), (j, i), (j, j), mirror
+
+            def rank_one(out, u, du=None):  # pc u u^H, or its derivative pc (du u^H + u du^H), entry by entry
+                z = u[X] * np.conj(u[Y]) if du is None else du[X] * np.conj(u[Y]) + u[X] * np.conj(du[Y])
+                out[...] = (pc * z).transpose(1, 0, 2).reshape(nb, -1)
+
+            U = latent(np.array([[c_, -s_ / e], [e * s_, c_]]))
+            rank_one(M[:, n4 + nc:], U)
+        if not derivative:
+            return V, mr, mc, M
+        dM = np.empty((nb, len(dk)), complex)
+        dM[:, :nm] = ker.ringdown * ps                          # log p
+        dM[:, nm:2 * nm] = ker.ringdown_image * ps
+        np.multiply(rc, r, out=dM[:, 2 * nm:3 * nm])
+        np.conj(dM[:, 2 * nm:3 * nm], out=dM[:, 3 * nm:n4])
+        dM[:, n4:n4 + nm] = ker.driven * s2                     # log s2
+        dM[:, n4 + nm:n4 + 2 * nm] = ker.driven_image * s2
+        np.multiply(ker.cross, m.kappa * s2, out=dM[:, n4 + 2 * nm:n4 + 3 * nm])
+        np.conj(dM[:, n4 + 2 * nm:n4 + 3 * nm], out=dM[:, n4 + 3 * nm:2 * n4])
+        k = 2 * n4
+        dM[:, k:k + nc] = noise                                 # log noise
+        k += nc
+        for dr_ in (dr_du, dr_dv):                              # u, v
+            np.multiply(rc, dr_, out=dM[:, k:k + nm])
+            np.conj(dM[:, k:k + nm], out=dM[:, k + nm:k + 2 * nm])
+            k += 2 * nm
+        if npair:
+            dM[:, k:k + q] = M[:, n4 + nc:]                     # the members' log p
+            k += q
+            for coef in (np.array([[-s_, -c_ / e], [e * c_, -s_]]),             # chi
+                         np.array([[0 * c_, 1j * s_ / e], [1j * e * s_, 0 * c_]])):  # psi
+                rank_one(dM[:, k:k + q], U, latent(coef))
+                k += q
+        return (V, mr, mc, M), (dk, dr, dc, dM[:, order])
+
+    @staticmethod
+    def _entry_index(m: Modal, lo, hi):
+        """The fixed part of :meth:`_entries`: the basis, the paired modes, and the rows, columns
+        (and parameters) of the entries, in the order their values are written there."""
+        nm, nc = len(m.poles), m.vectors.shape[0]
+        c = m.vectors
+        V = np.ascontiguousarray(np.hstack([c, c.conj(), np.eye(nc)]))
+        members = np.ravel(np.column_stack([lo, hi])).astype(int)
+        i, n2, ch = np.arange(nm), 2 * nm, 2 * nm + np.arange(nc)
+        br, bc = np.r_[i, nm + i, i, nm + i], np.r_[i, nm + i, nm + i, i]   # e1, e2, x, conj(x)
+        i2, j2 = np.repeat(lo, 2), np.repeat(hi, 2)
+        pr = np.r_[i2, i2, j2, j2, nm + i2, nm + i2, nm + j2, nm + j2]
+        pcl = np.r_[i2, j2, i2, j2, nm + i2, nm + j2, nm + i2, nm + j2]
+        mr, mc = np.r_[br, ch, pr], np.r_[bc, ch, pcl]
+        npair = len(lo)
+        k_pair = 4 * nm + nc + np.arange(2 * npair) // 2
+        dk = np.r_[np.tile(i, 4), nm + np.tile(i, 4), ch, n2 + nc + np.tile(i, 2), n2 + nc + nm + np.tile(i, 2),
+                   np.tile(members, 8), np.tile(k_pair, 8), np.tile(k_pair + npair, 8)]
+        uv_r, uv_c = np.r_[i, nm + i], np.r_[nm + i, i]
+        dr = np.r_[br, br, ch, uv_r, uv_r, pr, pr, pr]
+        dc = np.r_[bc, bc, ch, uv_c, uv_c, pcl, pcl, pcl]
+        order = np.lexsort((dc, dk))  # by parameter, then column: the C code sums each run into one outer product
+        as_int = (lambda *a: tuple(np.ascontiguousarray(x, np.intc) for x in a))
+        return V, members, as_int(mr, mc), as_int(dk[order], dr[order], dc[order]), order
+
+    def _native_ll(self, terms, nf):
+        noise = np.exp(nf.log_noise) * self.wp
+        return -self.weight * (np.sum(terms) + self.n_rest * np.sum(np.log(noise)) + np.sum(self.rest_diag / noise))
+
     def parts(self, m: Modal, ker, nf: NuisanceFit, outer=None):
         """Log-likelihood with the expected matrices S and their inverses it was computed from
-        (for :meth:`loglike`'s ``parts``)."""
+        (for :meth:`loglike`'s ``parts``; None for both from the native likelihood)."""
+        if fastlik.native() is not None:
+            V, mr, mc, mval = self._entries(m, ker, nf)
+            terms, _, _ = fastlik.whittle_terms(V, mr, mc, mval, self.P)
+            return self._native_ll(terms, nf), None, None
         S = self.expected(m, ker, nf, outer or self._outer(m))
         L = np.linalg.cholesky(S)
         logdet = 2.0 * np.sum(np.log(np.abs(np.einsum("bii->bi", L))), axis=1)
@@ -394,11 +506,14 @@ class Whittle:
                 parts=None, lazy=False):
         """Log-likelihood; with ``grad`` also its gradient in ``nf.vector()`` (the log powers, log
         noise, phase, pair); with ``fisher`` also the Fisher information in the same parameters,
-        F_kl = (nu / c) sum_b Re tr(S^-1 dS_k S^-1 dS_l) (plus the noise-only bins' share), on the
-        parameters ``rows`` (bool mask; default all) and zero elsewhere (a held sensor noise needs none).
+        F_kl = (nu / c) sum_b Re tr(S^-1 dS_k S^-1 dS_l) (plus the noise-only bins' share). ``rows``
+        (bool mask; default all): the gradient and the Fisher information on these parameters only,
+        zero elsewhere (a held sensor noise needs neither).
         ``parts``: :meth:`parts` at this ``nf`` already computed (a scoring step's accepted trial).
         ``lazy``: the Fisher information as a function that computes it when called (a scoring
         step that ends the fit never needs it: a third of a full-band step's cost)."""
+        if fastlik.native() is not None:
+            return self._native_loglike(m, ker, nf, grad, fisher, rows, parts, lazy)
         outer = outer or self._outer(m)
         ll, S, Sinv = parts or self.parts(m, ker, nf, outer)
         if not (grad or fisher):
@@ -414,11 +529,47 @@ class Whittle:
         nm = len(m.poles)
         k_noise = slice(2 * nm, 2 * nm + nc)
         g[k_noise] -= self.weight * (self.n_rest - self.rest_diag / noise)
+        if rows is not None:
+            g = np.where(rows, g, 0.0)
         if not fisher:
             return ll, g
         if lazy:
             return ll, g, lambda: self._fisher(dS, Sinv, rows, nm, k_noise)
         return ll, g, self._fisher(dS, Sinv, rows, nm, k_noise)
+
+    def _native_loglike(self, m, ker, nf, grad, fisher, rows, parts, lazy):
+        """:meth:`loglike` from the native likelihood (:mod:`peterfmu.fastlik`)."""
+        if not (grad or fisher):
+            return parts[0] if parts is not None else self.parts(m, ker, nf)[0]
+        Sent, dent = self._entries(m, ker, nf, derivative=True)
+        nm, nc = len(m.poles), m.vectors.shape[0]
+        npar = len(nf.vector())
+        r = np.ones(npar, bool) if rows is None else np.asarray(rows, bool)
+        if not r.all():  # the entries of the other parameters are left out (a held sensor noise, held modes)
+            key = ("rows", self.s.df, r.tobytes())
+            if key not in m.cache:
+                sel = np.flatnonzero(r[dent[0]])
+                m.cache[key] = (sel,) + tuple(np.ascontiguousarray(a[sel]) for a in dent[:3])
+            sel, *index = m.cache[key]
+            dent = (*index, dent[3][:, sel])
+        terms, kr, q = fastlik.whittle_terms(*Sent, self.P, derivs=dent, npar=npar)
+        ll = self._native_ll(terms, nf)
+        noise = np.exp(nf.log_noise) * self.wp
+        g = -self.weight * (kr @ q)
+        k_noise = slice(2 * nm, 2 * nm + nc)
+        g[k_noise] -= self.weight * (self.n_rest - self.rest_diag / noise)
+        g[~r] = 0.0
+        if not fisher:
+            return ll, g
+
+        def information():
+            F = np.zeros((npar, npar))
+            K = kr[r]
+            F[np.ix_(r, r)] = self.weight * (K @ K.T)
+            noise_rows = np.flatnonzero(r[k_noise]) + 2 * nm
+            F[noise_rows, noise_rows] += self.weight * self.n_rest
+            return F
+        return (ll, g, information) if lazy else (ll, g, information())
 
     def _fisher(self, dS, Sinv, rows, nm, k_noise):
         """The Fisher information of :meth:`loglike` from its dS and S^-1."""
@@ -628,7 +779,7 @@ class Whittle:
             full = x.copy()
             full[k] = v
             try:
-                val, grad = self.loglike(m, ker, x0.with_vector(full), grad=True, outer=outer)
+                val, grad = self.loglike(m, ker, x0.with_vector(full), grad=True, outer=outer, rows=k)
             except np.linalg.LinAlgError:
                 return 1e300, np.zeros(len(v))
             return -val / scale, -grad[k] / scale

@@ -1,0 +1,101 @@
+"""The Whittle likelihood's loop over bins in C (``native/whittle.c``), compiled with gcc on first
+use and loaded with ctypes; :mod:`peterfmu.likelihood` falls back to numpy where that fails.
+
+Why: a line-core nuisance fit works on ~100 bins of 6 x 6 matrices, where numpy's per-call cost,
+not arithmetic, set the time (~30 ms a fit, thousands of fits per diagnosis). The library is cached
+under ``$PETERFMU_CACHE`` (default ``$XDG_CACHE_HOME/peterfmu`` or ``~/.cache/peterfmu``), keyed
+by the source's hash. ``PETERFMU_NATIVE=0`` turns it off (the numpy path is the reference the
+tests compare it with).
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+SOURCE = Path(__file__).resolve().parent / "native" / "whittle.c"
+_LIB = {}
+FLAGS = ("-shared", "-fPIC", "-O2", "-std=c99", "-fcx-limited-range")
+"""gcc's flags (``-fcx-limited-range``: complex products inline, without C99's recovery of
+infinities and NaNs, which are never there)."""
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("PETERFMU_CACHE")
+    if not root:
+        root = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "peterfmu")
+    return Path(root)
+
+
+def _compile() -> ctypes.CDLL | None:
+    try:
+        tag = hashlib.sha256(SOURCE.read_bytes() + " ".join(FLAGS).encode()).hexdigest()[:16]
+    except OSError:  # an install without the C sources
+        return None
+    for d in (_cache_dir(), Path(tempfile.gettempdir()) / "peterfmu-cache"):
+        lib = d / f"whittle-{tag}.so"
+        try:
+            if not lib.exists():
+                d.mkdir(parents=True, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(suffix=".so", dir=d)
+                os.close(fd)
+                subprocess.run(["gcc", *FLAGS, "-o", tmp, str(SOURCE), "-lm"],
+                               check=True, capture_output=True, timeout=120)
+                os.replace(tmp, lib)  # atomic: parallel first uses (pytest, workers) each write their own
+            return ctypes.CDLL(str(lib))
+        except (OSError, subprocess.SubprocessError):
+            continue
+    return None
+
+
+def native():
+    """The C function ``pf_whittle``, or None (no gcc, or ``PETERFMU_NATIVE=0``)."""
+    if os.environ.get("PETERFMU_NATIVE", "1") == "0":
+        return None
+    if "f" not in _LIB:
+        lib = _compile()
+        f = None
+        if lib is not None:
+            f = lib.pf_whittle
+            f.restype = ctypes.c_int
+            f.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p] + [ctypes.c_int] + [ctypes.c_void_p] * 5 \
+                + [ctypes.c_int] * 2 + [ctypes.c_void_p] * 6
+        _LIB["f"] = f
+    return _LIB["f"]
+
+
+def _ptr(a):
+    return a.ctypes.data if a is not None else None
+
+
+def whittle_terms(V, mr, mc, mval, P, derivs=None, npar=0):
+    """Per-bin log det S + tr(S^-1 P) (nb,), and with ``derivs`` = (dk, dr, dc, dval) also the
+    K_k as real vectors (npar, nb * nc^2) and I - Q likewise (nb * nc^2,) (see ``whittle.c``).
+    Raises numpy.linalg.LinAlgError where an S is not positive definite."""
+    f = native()
+    nb, nc = P.shape[0], P.shape[1]
+    V = np.ascontiguousarray(V, complex)
+    mr, mc = np.ascontiguousarray(mr, np.intc), np.ascontiguousarray(mc, np.intc)
+    mval = np.ascontiguousarray(mval, complex)
+    terms = np.empty(nb)
+    kr = q = None
+    nd = 0
+    dk = dr = dc = dval = None
+    if derivs is not None:
+        dk, dr, dc, dval = derivs
+        dk, dr, dc = (np.ascontiguousarray(a, np.intc) for a in (dk, dr, dc))
+        dval = np.ascontiguousarray(dval, complex)
+        nd = len(dk)
+        kr = np.empty((npar, nb * nc * nc))
+        q = np.empty(nb * nc * nc)
+    status = f(nb, nc, V.shape[1], _ptr(V), len(mr), _ptr(mr), _ptr(mc), _ptr(mval), _ptr(P), _ptr(terms),
+               nd, npar, _ptr(dk), _ptr(dr), _ptr(dc), _ptr(dval), _ptr(kr), _ptr(q))
+    if status != 0:
+        raise np.linalg.LinAlgError(f"expected Welch matrix not positive definite at bin {status - 1}"
+                                    if status > 0 else "too many channels or modes for the native likelihood")
+    return terms, kr, q
