@@ -20,9 +20,9 @@ import numpy as np
 
 SOURCE = Path(__file__).resolve().parent / "native" / "whittle.c"
 _LIB = {}
-FLAGS = ("-shared", "-fPIC", "-O2", "-std=c99", "-fcx-limited-range")
-"""gcc's flags (``-fcx-limited-range``: complex products inline, without C99's recovery of
-infinities and NaNs, which are never there)."""
+FLAGS = ("-shared", "-fPIC", "-O3", "-std=c99", "-fno-math-errno")
+"""gcc's flags (``-O3`` vectorizes the loops over the lanes of bins; ``-fno-math-errno`` lets it
+take the square roots of a lane block at once)."""
 
 
 def _cache_dir() -> Path:

@@ -11,125 +11,193 @@
  * written as real vectors of nc^2 numbers (the diagonal, then sqrt 2 Re and sqrt 2 Im of each
  * upper element), so that <A, B> is their dot product: the gradient and the Fisher information
  * are then one matrix-vector and one matrix-matrix product (BLAS, in numpy).
+ *
+ * The bins are independent: NL of them go through the same arithmetic side by side (each number
+ * below is an array over those lanes, real and imaginary parts apart), so that the compiler can
+ * use the vector unit; the lanes of a last, partial block repeat its last bin.
  */
-#include <complex.h>
 #include <math.h>
 #include <string.h>
 
-typedef double complex cplx;
 #define NCMAX 16
 #define NVMAX 64
+#define NL 4
+#define LANES for (int l = 0; l < NL; ++l)
 
-static int cholesky(int n, cplx *S, cplx *L)
-{ /* S: lower triangle used; L lower, row-major n x n */
-    for (int j = 0; j < n; ++j) {
-        double d = creal(S[j * n + j]);
-        for (int k = 0; k < j; ++k)
-            d -= creal(L[j * n + k]) * creal(L[j * n + k]) + cimag(L[j * n + k]) * cimag(L[j * n + k]);
-        if (!(d > 0.0)) return 1;
-        double ljj = sqrt(d);
-        L[j * n + j] = ljj;
-        for (int i = j + 1; i < n; ++i) {
-            cplx s = S[i * n + j];
-            for (int k = 0; k < j; ++k) s -= L[i * n + k] * conj(L[j * n + k]);
-            L[i * n + j] = s / ljj;
-        }
-        for (int k = j + 1; k < n; ++k) L[j * n + k] = 0.0;
-    }
-    return 0;
+typedef struct { double re[NL], im[NL]; } cv; /* one complex number per lane */
+
+static inline void cv_zero(cv *a) { LANES { a->re[l] = 0.0; a->im[l] = 0.0; } }
+
+/* a += w * (x + i y), w per lane, x + i y the same in every lane */
+static inline void cv_axpy_s(cv *a, const cv *w, double x, double y)
+{
+    LANES { a->re[l] += w->re[l] * x - w->im[l] * y; a->im[l] += w->re[l] * y + w->im[l] * x; }
 }
 
-static void forward(int n, const cplx *L, const cplx *x, cplx *y)
-{ /* y = L^-1 x */
+/* a += u * conj(v) */
+static inline void cv_add_uvc(cv *a, const cv *u, const cv *v)
+{
+    LANES { a->re[l] += u->re[l] * v->re[l] + u->im[l] * v->im[l]; a->im[l] += u->im[l] * v->re[l] - u->re[l] * v->im[l]; }
+}
+
+/* a -= u * v */
+static inline void cv_sub_uv(cv *a, const cv *u, const cv *v)
+{
+    LANES { a->re[l] -= u->re[l] * v->re[l] - u->im[l] * v->im[l]; a->im[l] -= u->re[l] * v->im[l] + u->im[l] * v->re[l]; }
+}
+
+/* y = L^-1 x (L lower, its diagonal real and inverted in dinv) */
+static void forward(int n, const cv *L, const double (*dinv)[NL], const cv *x, cv *y)
+{
     for (int i = 0; i < n; ++i) {
-        cplx s = x[i];
-        for (int k = 0; k < i; ++k) s -= L[i * n + k] * y[k];
-        y[i] = s / creal(L[i * n + i]);
+        cv s = x[i];
+        for (int k = 0; k < i; ++k) cv_sub_uv(&s, &L[i * n + k], &y[k]);
+        LANES { y[i].re[l] = s.re[l] * dinv[i][l]; y[i].im[l] = s.im[l] * dinv[i][l]; }
     }
 }
 
-/* Returns 0, or 1 + the bin where S was not positive definite.
- * V: nc x nv; entries of M: mr, mc (nent), mval (nb x nent); P: nb x nc x nc;
+/* Returns 0, or 1 + the bin where S was not positive definite (-1: too many channels or modes).
+ * V: nc x nv (interleaved complex); entries of M: mr, mc (nent), mval (nb x nent); P: nb x nc x nc;
  * out: terms[b] = log det S_b + tr(S_b^-1 P_b).
  * With nd > 0 also the derivatives: dk, dr, dc (nd), dval (nb x nd), npar parameters:
  * kr (npar x nb x nc^2) the K_k as real vectors, q (nb x nc^2) I - Q likewise; the derivative
  * entries sorted by parameter, then column (each run of one (k, c) is one outer product). */
-int pf_whittle(int nb, int nc, int nv, const cplx *V, int nent, const int *mr, const int *mc,
-               const cplx *mval, const cplx *P, double *terms, int nd, int npar, const int *dk,
-               const int *dr, const int *dc, const cplx *dval, double *kr, double *q)
+int pf_whittle(int nb, int nc, int nv, const double *V, int nent, const int *mr, const int *mc,
+               const double *mval, const double *P, double *terms, int nd, int npar, const int *dk,
+               const int *dr, const int *dc, const double *dval, double *kr, double *q)
 {
     if (nc > NCMAX || nv > NVMAX) return -1;
     const int nc2 = nc * nc;
     const double r2 = sqrt(2.0);
-    cplx S[NCMAX * NCMAX], L[NCMAX * NCMAX], Y[NCMAX * NCMAX], Q[NCMAX * NCMAX];
-    cplx col[NCMAX], tmp[NCMAX], Vt[NVMAX * NCMAX], A[NVMAX * NCMAX]; /* Vt[r * nc + i] = (L^-1 V)[i, r] */
-    if (nd > 0) memset(kr, 0, sizeof(double) * (size_t)npar * nb * nc2);
-    for (int b = 0; b < nb; ++b) {
-        const cplx *mv = mval + (size_t)b * nent;
+    cv S[NCMAX * NCMAX], L[NCMAX * NCMAX], Y[NCMAX * NCMAX], Q[NCMAX * NCMAX];
+    cv A[NVMAX * NCMAX], Vt[NVMAX * NCMAX], col[NCMAX], x[NCMAX];
+    double dinv[NCMAX][NL], Kloc[NCMAX * NCMAX][NL];
+    int lane_bin[NL], tpos[NCMAX * NCMAX];
+    for (int i = 0, t = 0; i < nc; ++i)  /* where element (i, j >= i) of a Hermitian matrix sits in its real vector */
+        for (int j = i; j < nc; ++j) { tpos[i * nc + j] = t; t += i == j ? 1 : 2; }
+    /* each (k, bin) of kr is written once (the entries of k are one run); the rows of parameters
+     * without entries are zero */
+    for (int k = 0; k < npar && nd > 0; ++k) {
+        int has = 0;
+        for (int e = 0; e < nd && !has; ++e) has = dk[e] == k;
+        if (!has) memset(kr + (size_t)k * nb * nc2, 0, sizeof(double) * (size_t)nb * nc2);
+    }
+    for (int b0 = 0; b0 < nb; b0 += NL) {
+        LANES lane_bin[l] = b0 + l < nb ? b0 + l : nb - 1;
+        const int nl = nb - b0 < NL ? nb - b0 : NL;
         /* S = sum_c a_c v_c^H with a_c = sum over the entries (r, c) of M_rc v_r */
-        for (int i = 0; i < nv * nc; ++i) A[i] = 0.0;
+        for (int i = 0; i < nv * nc; ++i) cv_zero(&A[i]);
         for (int e = 0; e < nent; ++e) {
-            const cplx w = mv[e];
+            cv w;
+            LANES { const double *z = mval + 2 * ((size_t)lane_bin[l] * nent + e); w.re[l] = z[0]; w.im[l] = z[1]; }
             const int r = mr[e];
-            cplx *a = A + mc[e] * nc;
-            for (int i = 0; i < nc; ++i) a[i] += w * V[i * nv + r];
+            cv *a = A + mc[e] * nc;
+            for (int i = 0; i < nc; ++i) cv_axpy_s(&a[i], &w, V[2 * (i * nv + r)], V[2 * (i * nv + r) + 1]);
         }
-        for (int i = 0; i < nc2; ++i) S[i] = 0.0;
+        for (int i = 0; i < nc2; ++i) cv_zero(&S[i]);
         for (int c = 0; c < nv; ++c) {
-            const cplx *a = A + c * nc;
+            const cv *a = A + c * nc;
             for (int i = 0; i < nc; ++i)
-                for (int j = 0; j <= i; ++j) S[i * nc + j] += a[i] * conj(V[j * nv + c]);
+                for (int j = 0; j <= i; ++j) {
+                    /* S_ij += a_i conj(v_jc) */
+                    const double vr = V[2 * (j * nv + c)], vi = -V[2 * (j * nv + c) + 1];
+                    cv_axpy_s(&S[i * nc + j], &a[i], vr, vi);
+                }
         }
-        if (cholesky(nc, S, L)) return 1 + b;
-        double logdet = 0.0;
-        for (int i = 0; i < nc; ++i) logdet += 2.0 * log(creal(L[i * nc + i]));
-        /* Y = L^-1 P (column by column), Q = L^-1 Y^H */
-        const cplx *Pb = P + (size_t)b * nc2;
+        /* Cholesky S = L L^H, lane by lane in step */
         for (int j = 0; j < nc; ++j) {
-            for (int i = 0; i < nc; ++i) col[i] = Pb[i * nc + j];
-            forward(nc, L, col, tmp);
-            for (int i = 0; i < nc; ++i) Y[i * nc + j] = tmp[i];
+            double d[NL];
+            LANES d[l] = S[j * nc + j].re[l];
+            for (int k = 0; k < j; ++k)
+                LANES d[l] -= L[j * nc + k].re[l] * L[j * nc + k].re[l] + L[j * nc + k].im[l] * L[j * nc + k].im[l];
+            for (int l = 0; l < nl; ++l)
+                if (!(d[l] > 0.0)) return 1 + b0 + l;
+            LANES { double s = sqrt(d[l] > 0.0 ? d[l] : 1.0); L[j * nc + j].re[l] = s; L[j * nc + j].im[l] = 0.0; dinv[j][l] = 1.0 / s; }
+            for (int i = j + 1; i < nc; ++i) {
+                cv s = S[i * nc + j];
+                for (int k = 0; k < j; ++k) {
+                    cv t;
+                    cv_zero(&t);
+                    cv_add_uvc(&t, &L[i * nc + k], &L[j * nc + k]);
+                    LANES { s.re[l] -= t.re[l]; s.im[l] -= t.im[l]; }
+                }
+                LANES { L[i * nc + j].re[l] = s.re[l] * dinv[j][l]; L[i * nc + j].im[l] = s.im[l] * dinv[j][l]; }
+            }
+            for (int k = j + 1; k < nc; ++k) cv_zero(&L[j * nc + k]);
         }
-        for (int j = 0; j < nc; ++j) {
-            for (int i = 0; i < nc; ++i) col[i] = conj(Y[j * nc + i]);
-            forward(nc, L, col, tmp);
-            for (int i = 0; i < nc; ++i) Q[i * nc + j] = tmp[i];
-        }
-        double quad = 0.0;
-        for (int i = 0; i < nc; ++i) quad += creal(Q[i * nc + i]);
-        terms[b] = logdet + quad;
-        if (nd <= 0) continue;
-        double *qb = q + (size_t)b * nc2;
-        int t = 0;
+        double logdet[NL];
+        LANES logdet[l] = 0.0;
         for (int i = 0; i < nc; ++i)
-            for (int j = i; j < nc; ++j) {
-                if (i == j) qb[t++] = 1.0 - creal(Q[i * nc + i]);
-                else { qb[t++] = -r2 * creal(Q[i * nc + j]); qb[t++] = -r2 * cimag(Q[i * nc + j]); }
-            }
-        for (int r = 0; r < nv; ++r) {
-            for (int i = 0; i < nc; ++i) col[i] = V[i * nv + r];
-            forward(nc, L, col, Vt + r * nc);
+            for (int l = 0; l < nl; ++l) logdet[l] += 2.0 * log(L[i * nc + i].re[l]);
+        /* Y = L^-1 P (column by column), Q = L^-1 Y^H */
+        for (int j = 0; j < nc; ++j) {
+            for (int i = 0; i < nc; ++i)
+                LANES { const double *z = P + 2 * ((size_t)lane_bin[l] * nc2 + i * nc + j); x[i].re[l] = z[0]; x[i].im[l] = z[1]; }
+            forward(nc, L, dinv, x, col);
+            for (int i = 0; i < nc; ++i) Y[i * nc + j] = col[i];
         }
-        /* K_k = sum_c a_c vt_c^H, a_c = sum over k's entries (r, c) of dM_rc vt_r (vt = L^-1 v);
-         * the entries come sorted by parameter, then column */
-        const cplx *dv = dval + (size_t)b * nd;
-        for (int e0 = 0; e0 < nd;) {
-            int e1 = e0;
-            for (int i = 0; i < nc; ++i) col[i] = 0.0;
-            for (; e1 < nd && dk[e1] == dk[e0] && dc[e1] == dc[e0]; ++e1) {
-                const cplx w = dv[e1], *x = Vt + dr[e1] * nc;
-                for (int i = 0; i < nc; ++i) col[i] += w * x[i];
-            }
-            const cplx *y = Vt + dc[e0] * nc;
-            double *kb = kr + ((size_t)dk[e0] * nb + b) * nc2;
-            t = 0;
+        for (int j = 0; j < nc; ++j) {
+            for (int i = 0; i < nc; ++i) LANES { x[i].re[l] = Y[j * nc + i].re[l]; x[i].im[l] = -Y[j * nc + i].im[l]; }
+            forward(nc, L, dinv, x, col);
+            for (int i = 0; i < nc; ++i) Q[i * nc + j] = col[i];
+        }
+        for (int l = 0; l < nl; ++l) {
+            double quad = 0.0;
+            for (int i = 0; i < nc; ++i) quad += Q[i * nc + i].re[l];
+            terms[b0 + l] = logdet[l] + quad;
+        }
+        if (nd <= 0) continue;
+        for (int l = 0; l < nl; ++l) {
+            double *qb = q + (size_t)(b0 + l) * nc2;
+            int t = 0;
             for (int i = 0; i < nc; ++i)
                 for (int j = i; j < nc; ++j) {
-                    const cplx z = col[i] * conj(y[j]);
-                    if (i == j) kb[t++] += creal(z);
-                    else { kb[t++] += r2 * creal(z); kb[t++] += r2 * cimag(z); }
+                    if (i == j) qb[t++] = 1.0 - Q[i * nc + i].re[l];
+                    else { qb[t++] = -r2 * Q[i * nc + j].re[l]; qb[t++] = -r2 * Q[i * nc + j].im[l]; }
                 }
-            e0 = e1;
+        }
+        for (int r = 0; r < nv; ++r) {
+            for (int i = 0; i < nc; ++i) LANES { x[i].re[l] = V[2 * (i * nv + r)]; x[i].im[l] = V[2 * (i * nv + r) + 1]; }
+            forward(nc, L, dinv, x, Vt + r * nc);
+        }
+        /* K_k = sum_c a_c vt_c^H, a_c = sum over k's entries (r, c) of dM_rc vt_r (vt = L^-1 v),
+         * summed in Kloc over the runs of one k, then written to kr */
+        for (int e0 = 0; e0 < nd;) {
+            const int k = dk[e0];
+            memset(Kloc, 0, sizeof(double) * NL * nc2);
+            while (e0 < nd && dk[e0] == k) {
+                int e1 = e0;
+                for (int i = 0; i < nc; ++i) cv_zero(&col[i]);
+                for (; e1 < nd && dk[e1] == k && dc[e1] == dc[e0]; ++e1) {
+                    cv w;
+                    LANES { const double *z = dval + 2 * ((size_t)lane_bin[l] * nd + e1); w.re[l] = z[0]; w.im[l] = z[1]; }
+                    const cv *xr = Vt + dr[e1] * nc;
+                    for (int i = 0; i < nc; ++i) {
+                        LANES {
+                            col[i].re[l] += w.re[l] * xr[i].re[l] - w.im[l] * xr[i].im[l];
+                            col[i].im[l] += w.re[l] * xr[i].im[l] + w.im[l] * xr[i].re[l];
+                        }
+                    }
+                }
+                const cv *y = Vt + dc[e0] * nc;
+                for (int i = 0; i < nc; ++i) {
+                    const cv *u = &col[i];
+                    double *kd = Kloc[tpos[i * nc + i]];
+                    LANES kd[l] += u->re[l] * y[i].re[l] + u->im[l] * y[i].im[l];
+                    for (int j = i + 1; j < nc; ++j) {  /* sqrt 2 (Re, Im) of col_i conj(y_j) */
+                        double *kre = Kloc[tpos[i * nc + j]], *kim = Kloc[tpos[i * nc + j] + 1];
+                        LANES {
+                            kre[l] += r2 * (u->re[l] * y[j].re[l] + u->im[l] * y[j].im[l]);
+                            kim[l] += r2 * (u->im[l] * y[j].re[l] - u->re[l] * y[j].im[l]);
+                        }
+                    }
+                }
+                e0 = e1;
+            }
+            for (int l = 0; l < nl; ++l) {
+                double *kb = kr + ((size_t)k * nb + b0 + l) * nc2;
+                for (int t = 0; t < nc2; ++t) kb[t] = Kloc[t][l];
+            }
         }
     }
     return 0;
