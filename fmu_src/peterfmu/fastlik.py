@@ -69,32 +69,37 @@ def native():
     return _LIB["f"]
 
 
-def _ptr(a):
-    return a.ctypes.data if a is not None else None
+class Arrays:
+    """Arrays handed to C over and over (a model's basis and entry indices, a record's Welch
+    matrices), converted and their addresses taken once."""
+
+    def __init__(self, **arrays):
+        for name, (a, dtype) in arrays.items():
+            a = np.ascontiguousarray(a, dtype)
+            setattr(self, name, a)
+            setattr(self, name + "_ptr", a.ctypes.data)
 
 
-def whittle_terms(V, mr, mc, mval, P, derivs=None, npar=0):
-    """Per-bin log det S + tr(S^-1 P) (nb,), and with ``derivs`` = (dk, dr, dc, dval) also the
+def whittle_terms(basis: Arrays, mval, P: Arrays, dval=None, index: Arrays = None, npar=0):
+    """Per-bin log det S + tr(S^-1 P) (nb,) for S = V M V^H (``basis``: ``V``, the entries' rows
+    ``mr`` and columns ``mc``; ``mval`` (nb, entries) complex; ``P``: the Welch matrices ``P``), and
+    with ``dval`` (nb, entries) at ``index`` (``dk``, ``dr``, ``dc``; sorted by dk, then dc) also the
     K_k as real vectors (npar, nb * nc^2) and I - Q likewise (nb * nc^2,) (see ``whittle.c``).
     Raises numpy.linalg.LinAlgError where an S is not positive definite."""
     f = native()
-    nb, nc = P.shape[0], P.shape[1]
-    V = np.ascontiguousarray(V, complex)
-    mr, mc = np.ascontiguousarray(mr, np.intc), np.ascontiguousarray(mc, np.intc)
-    mval = np.ascontiguousarray(mval, complex)
+    nb, nc = P.P.shape[0], P.P.shape[1]
+    mval = np.ascontiguousarray(mval, complex)  # (a column selection comes out in Fortran order)
+    dval = None if dval is None else np.ascontiguousarray(dval, complex)
     terms = np.empty(nb)
     kr = q = None
-    nd = 0
-    dk = dr = dc = dval = None
-    if derivs is not None:
-        dk, dr, dc, dval = derivs
-        dk, dr, dc = (np.ascontiguousarray(a, np.intc) for a in (dk, dr, dc))
-        dval = np.ascontiguousarray(dval, complex)
-        nd = len(dk)
+    nd, dk = 0, None
+    if dval is not None:
+        nd = len(index.dk)
         kr = np.empty((npar, nb * nc * nc))
         q = np.empty(nb * nc * nc)
-    status = f(nb, nc, V.shape[1], _ptr(V), len(mr), _ptr(mr), _ptr(mc), _ptr(mval), _ptr(P), _ptr(terms),
-               nd, npar, _ptr(dk), _ptr(dr), _ptr(dc), _ptr(dval), _ptr(kr), _ptr(q))
+    status = f(nb, nc, basis.V.shape[1], basis.V_ptr, len(basis.mr), basis.mr_ptr, basis.mc_ptr, mval.ctypes.data,
+               P.P_ptr, terms.ctypes.data, nd, npar, *((index.dk_ptr, index.dr_ptr, index.dc_ptr, dval.ctypes.data,
+                                                        kr.ctypes.data, q.ctypes.data) if nd else (None,) * 6))
     if status != 0:
         raise np.linalg.LinAlgError(f"expected Welch matrix not positive definite at bin {status - 1}"
                                     if status > 0 else "too many channels or modes for the native likelihood")

@@ -206,6 +206,7 @@ class Whittle:
         self.floor = noise_floor(spectra)  # for the cold starts (once, not per fit: a quantile over all bins)
         self.frozen = None  # a decision of stationary() held while a fit's neighbourhood is probed
         self.trace = np.einsum("bii->b", self.P).real
+        self._P = fastlik.Arrays(P=(self.P, complex))  # (for the native likelihood)
 
     def kernels(self, m: Modal, bins=None):
         """Line-shape kernels of each mode at the active bins (or at ``bins``): for a mode that
@@ -389,8 +390,12 @@ class Whittle:
         npair = lo.size
         key = ("entries", self.s.df)
         if key not in m.cache:
-            m.cache[key] = self._entry_index(m, lo, hi)
-        V, members, (mr, mc), (dk, dr, dc), order = m.cache[key]
+            idx = _entry_index(nm, nc, lo, hi)
+            c = m.vectors
+            basis = fastlik.Arrays(V=(np.hstack([c, c.conj(), np.eye(nc)]), complex), mr=(idx[1], np.intc),
+                                   mc=(idx[2], np.intc))
+            m.cache[key] = (basis,) + idx
+        basis, members, _, _, (dk, dr, dc), order = m.cache[key]
         p, s2 = np.exp(nf.log_p), np.exp(nf.log_s2)
         solo = np.ones(nm)
         solo[members] = 0.0
@@ -430,7 +435,7 @@ class Whittle:
             U = latent(np.array([[c_, -s_ / e], [e * s_, c_]]))
             rank_one(M[:, n4 + nc:], U)
         if not derivative:
-            return V, mr, mc, M
+            return basis, M
         dM = np.empty((nb, len(dk)), complex)
         dM[:, :nm] = ker.ringdown * ps                          # log p
         dM[:, nm:2 * nm] = ker.ringdown_image * ps
@@ -454,32 +459,7 @@ class Whittle:
                          np.array([[0 * c_, 1j * s_ / e], [1j * e * s_, 0 * c_]])):  # psi
                 rank_one(dM[:, k:k + q], U, latent(coef))
                 k += q
-        return (V, mr, mc, M), (dk, dr, dc, dM[:, order])
-
-    @staticmethod
-    def _entry_index(m: Modal, lo, hi):
-        """The fixed part of :meth:`_entries`: the basis, the paired modes, and the rows, columns
-        (and parameters) of the entries, in the order their values are written there."""
-        nm, nc = len(m.poles), m.vectors.shape[0]
-        c = m.vectors
-        V = np.ascontiguousarray(np.hstack([c, c.conj(), np.eye(nc)]))
-        members = np.ravel(np.column_stack([lo, hi])).astype(int)
-        i, n2, ch = np.arange(nm), 2 * nm, 2 * nm + np.arange(nc)
-        br, bc = np.r_[i, nm + i, i, nm + i], np.r_[i, nm + i, nm + i, i]   # e1, e2, x, conj(x)
-        i2, j2 = np.repeat(lo, 2), np.repeat(hi, 2)
-        pr = np.r_[i2, i2, j2, j2, nm + i2, nm + i2, nm + j2, nm + j2]
-        pcl = np.r_[i2, j2, i2, j2, nm + i2, nm + j2, nm + i2, nm + j2]
-        mr, mc = np.r_[br, ch, pr], np.r_[bc, ch, pcl]
-        npair = len(lo)
-        k_pair = 4 * nm + nc + np.arange(2 * npair) // 2
-        dk = np.r_[np.tile(i, 4), nm + np.tile(i, 4), ch, n2 + nc + np.tile(i, 2), n2 + nc + nm + np.tile(i, 2),
-                   np.tile(members, 8), np.tile(k_pair, 8), np.tile(k_pair + npair, 8)]
-        uv_r, uv_c = np.r_[i, nm + i], np.r_[nm + i, i]
-        dr = np.r_[br, br, ch, uv_r, uv_r, pr, pr, pr]
-        dc = np.r_[bc, bc, ch, uv_c, uv_c, pcl, pcl, pcl]
-        order = np.lexsort((dc, dk))  # by parameter, then column: the C code sums each run into one outer product
-        as_int = (lambda *a: tuple(np.ascontiguousarray(x, np.intc) for x in a))
-        return V, members, as_int(mr, mc), as_int(dk[order], dr[order], dc[order]), order
+        return basis, M, dM[:, order]
 
     def _native_ll(self, terms, nf):
         noise = np.exp(nf.log_noise) * self.wp
@@ -489,8 +469,7 @@ class Whittle:
         """Log-likelihood with the expected matrices S and their inverses it was computed from
         (for :meth:`loglike`'s ``parts``; None for both from the native likelihood)."""
         if fastlik.native() is not None:
-            V, mr, mc, mval = self._entries(m, ker, nf)
-            terms, _, _ = fastlik.whittle_terms(V, mr, mc, mval, self.P)
+            terms, _, _ = fastlik.whittle_terms(*self._entries(m, ker, nf), self._P)
             return self._native_ll(terms, nf), None, None
         S = self.expected(m, ker, nf, outer or self._outer(m))
         L = np.linalg.cholesky(S)
@@ -541,21 +520,24 @@ class Whittle:
         """:meth:`loglike` from the native likelihood (:mod:`peterfmu.fastlik`)."""
         if not (grad or fisher):
             return parts[0] if parts is not None else self.parts(m, ker, nf)[0]
-        Sent, dent = self._entries(m, ker, nf, derivative=True)
+        basis, M, dM = self._entries(m, ker, nf, derivative=True)
         nm, nc = len(m.poles), m.vectors.shape[0]
         npar = len(nf.vector())
         r = np.ones(npar, bool) if rows is None else np.asarray(rows, bool)
-        if not r.all():  # the entries of the other parameters are left out (a held sensor noise, held modes)
-            key = ("rows", self.s.df, r.tobytes())
-            if key not in m.cache:
-                sel = np.flatnonzero(r[dent[0]])
-                m.cache[key] = (sel,) + tuple(np.ascontiguousarray(a[sel]) for a in dent[:3])
-            sel, *index = m.cache[key]
-            dent = (*index, dent[3][:, sel])
-        terms, kr, q = fastlik.whittle_terms(*Sent, self.P, derivs=dent, npar=npar)
+        # the entries of the parameters in r only (not a held sensor noise, held modes), numbered
+        # within r: K and the gradient come out for those alone
+        key = ("rows", self.s.df, r.tobytes())
+        if key not in m.cache:
+            dk, dr, dc = m.cache[("entries", self.s.df)][4]
+            sel = np.flatnonzero(r[dk])
+            m.cache[key] = (sel, fastlik.Arrays(dk=((np.cumsum(r) - 1)[dk[sel]], np.intc), dr=(dr[sel], np.intc),
+                                                dc=(dc[sel], np.intc)))
+        sel, index = m.cache[key]
+        terms, kr, q = fastlik.whittle_terms(basis, M, self._P, dM if r.all() else dM[:, sel], index, int(r.sum()))
         ll = self._native_ll(terms, nf)
         noise = np.exp(nf.log_noise) * self.wp
-        g = -self.weight * (kr @ q)
+        g = np.zeros(npar)
+        g[r] = -self.weight * (kr @ q)
         k_noise = slice(2 * nm, 2 * nm + nc)
         g[k_noise] -= self.weight * (self.n_rest - self.rest_diag / noise)
         g[~r] = 0.0
@@ -564,8 +546,7 @@ class Whittle:
 
         def information():
             F = np.zeros((npar, npar))
-            K = kr[r]
-            F[np.ix_(r, r)] = self.weight * (K @ K.T)
+            F[np.ix_(r, r)] = self.weight * (kr @ kr.T)
             noise_rows = np.flatnonzero(r[k_noise]) + 2 * nm
             F[noise_rows, noise_rows] += self.weight * self.n_rest
             return F
@@ -792,6 +773,36 @@ class Whittle:
             x[k] = res.x
             ll = -res.fun * scale
         return x0.with_vector(x, loglike=ll)
+
+
+_ENTRY_INDEX = {}
+
+
+def _entry_index(nm, nc, lo, hi):
+    """The fixed part of :meth:`Whittle._entries` for ``nm`` modes, ``nc`` channels and the mode
+    pairs (``lo``, ``hi``): the paired modes, the rows and columns of M's entries, and those of
+    dM's, each with its parameter, sorted by parameter, then column (the order the C code sums
+    them in; ``order``: that sort of the entries as :meth:`Whittle._entries` writes them)."""
+    key = (nm, nc, lo.tobytes(), hi.tobytes())
+    if key in _ENTRY_INDEX:
+        return _ENTRY_INDEX[key]
+    members = np.ravel(np.column_stack([lo, hi])).astype(int)
+    i, n2, ch = np.arange(nm), 2 * nm, 2 * nm + np.arange(nc)
+    br, bc = np.concatenate([i, nm + i, i, nm + i]), np.concatenate([i, nm + i, nm + i, i])  # e1, e2, x, conj(x)
+    i2, j2 = np.repeat(lo, 2), np.repeat(hi, 2)
+    pr = np.concatenate([i2, i2, j2, j2, nm + i2, nm + i2, nm + j2, nm + j2])
+    pcl = np.concatenate([i2, j2, i2, j2, nm + i2, nm + j2, nm + i2, nm + j2])
+    mr, mc = np.concatenate([br, ch, pr]), np.concatenate([bc, ch, pcl])
+    npair = len(lo)
+    k_pair = 4 * nm + nc + np.arange(2 * npair) // 2
+    dk = np.concatenate([np.tile(i, 4), nm + np.tile(i, 4), ch, n2 + nc + np.tile(i, 2), n2 + nc + nm + np.tile(i, 2),
+                         np.tile(members, 8), np.tile(k_pair, 8), np.tile(k_pair + npair, 8)])
+    uv_r, uv_c = np.concatenate([i, nm + i]), np.concatenate([nm + i, i])
+    dr = np.concatenate([br, br, ch, uv_r, uv_r, pr, pr, pr])
+    dc = np.concatenate([bc, bc, ch, uv_c, uv_c, pcl, pcl, pcl])
+    order = np.lexsort((dc, dk))  # by parameter, then column: the C code sums each run into one outer product
+    _ENTRY_INDEX[key] = out = (members, mr, mc, (dk[order], dr[order], dc[order]), order)
+    return out
 
 
 def _coherent(p, phase):
