@@ -399,15 +399,19 @@ class Whittle:
         p, s2 = np.exp(nf.log_p), np.exp(nf.log_s2)
         solo = np.ones(nm)
         solo[members] = 0.0
-        r, dr_du, dr_dv = _coherent(p, nf.phase)
+        r, dr_du, dr_dv = _coherent(p, nf.phase, derivative)
         ps = p * solo
         rc = ker.ringdown_cross
         noise = np.exp(nf.log_noise) * self.wp
         n4, q = 4 * nm, 16 * npair
+        if not hasattr(ker, "both"):  # (kept with the kernels) the mode's and its mirror's, side by side
+            ker.both = (np.hstack([ker.ringdown, ker.ringdown_image]), np.hstack([ker.driven, ker.driven_image]))
+        ring, driven = ker.both
+        ring_p, driven_s = ring * np.concatenate([ps, ps]), driven * np.concatenate([s2, s2])
+        rc_r, cross_s = rc * r, ker.cross * (m.kappa * s2)
         M = np.empty((nb, n4 + nc + q), complex)
-        M[:, :nm] = ker.ringdown * ps + ker.driven * s2            # c c^H
-        M[:, nm:2 * nm] = ker.ringdown_image * ps + ker.driven_image * s2   # conj(c) c^T
-        np.add(ker.cross * (m.kappa * s2), rc * r, out=M[:, 2 * nm:3 * nm])   # c c^T
+        np.add(ring_p, driven_s, out=M[:, :2 * nm])               # c c^H, conj(c) c^T
+        np.add(cross_s, rc_r, out=M[:, 2 * nm:3 * nm])            # c c^T
         np.conj(M[:, 2 * nm:3 * nm], out=M[:, 3 * nm:n4])
         M[:, n4:n4 + nc] = noise
         if npair:
@@ -437,14 +441,12 @@ class Whittle:
         if not derivative:
             return basis, M
         dM = np.empty((nb, len(dk)), complex)
-        dM[:, :nm] = ker.ringdown * ps                          # log p
-        dM[:, nm:2 * nm] = ker.ringdown_image * ps
-        np.multiply(rc, r, out=dM[:, 2 * nm:3 * nm])
-        np.conj(dM[:, 2 * nm:3 * nm], out=dM[:, 3 * nm:n4])
-        dM[:, n4:n4 + nm] = ker.driven * s2                     # log s2
-        dM[:, n4 + nm:n4 + 2 * nm] = ker.driven_image * s2
-        np.multiply(ker.cross, m.kappa * s2, out=dM[:, n4 + 2 * nm:n4 + 3 * nm])
-        np.conj(dM[:, n4 + 2 * nm:n4 + 3 * nm], out=dM[:, n4 + 3 * nm:2 * n4])
+        dM[:, :2 * nm] = ring_p                                 # log p
+        dM[:, 2 * nm:3 * nm] = rc_r
+        np.conj(rc_r, out=dM[:, 3 * nm:n4])
+        dM[:, n4:n4 + 2 * nm] = driven_s                        # log s2
+        dM[:, n4 + 2 * nm:n4 + 3 * nm] = cross_s
+        np.conj(cross_s, out=dM[:, n4 + 3 * nm:2 * n4])
         k = 2 * n4
         dM[:, k:k + nc] = noise                                 # log noise
         k += nc
@@ -805,11 +807,14 @@ def _entry_index(nm, nc, lo, hi):
     return out
 
 
-def _coherent(p, phase):
-    """r = p (u + i v) / sqrt(1 + u^2 + v^2) (|r| < p) and its derivatives in u and v."""
+def _coherent(p, phase, derivative=True):
+    """r = p (u + i v) / sqrt(1 + u^2 + v^2) (|r| < p) and its derivatives in u and v (None
+    without ``derivative``)."""
     u, v = phase
     s = np.sqrt(1.0 + u * u + v * v)
     r = p * (u + 1j * v) / s
+    if not derivative:
+        return r, None, None
     du = p * ((1.0 + v * v) - 1j * u * v) / s ** 3
     dv = p * (-u * v + 1j * (1.0 + u * u)) / s ** 3
     return r, du, dv
