@@ -207,6 +207,7 @@ class Whittle:
         self.frozen = None  # a decision of stationary() held while a fit's neighbourhood is probed
         self.trace = np.einsum("bii->b", self.P).real
         self._P = fastlik.Arrays(P=(self.P, complex))  # (for the native likelihood)
+        self._rest_terms = (None, 0.0, 0.0)
 
     def kernels(self, m: Modal, bins=None):
         """Line-shape kernels of each mode at the active bins (or at ``bins``): for a mode that
@@ -464,8 +465,14 @@ class Whittle:
         return basis, M, dM[:, order]
 
     def _native_ll(self, terms, nf):
-        noise = np.exp(nf.log_noise) * self.wp
-        return -self.weight * (np.sum(terms) + self.n_rest * np.sum(np.log(noise)) + np.sum(self.rest_diag / noise))
+        """The log-likelihood from the C loop's per-bin terms, with the noise-only bins' share (its
+        two sums kept for the last sensor noise: a line-core fit holds it)."""
+        key = nf.log_noise.tobytes()
+        if self._rest_terms[0] != key:
+            noise = np.exp(nf.log_noise) * self.wp
+            self._rest_terms = (key, self.n_rest * np.sum(np.log(noise)), np.sum(self.rest_diag / noise))
+        _, a, b = self._rest_terms
+        return -self.weight * (np.sum(terms) + a + b)
 
     def parts(self, m: Modal, ker, nf: NuisanceFit, outer=None):
         """Log-likelihood with the expected matrices S and their inverses it was computed from

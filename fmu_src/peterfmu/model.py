@@ -180,7 +180,25 @@ def equilibrium(model: str, v: dict, tol: float = 1e-12, max_iter: int = 50) -> 
     p = geometry_vector(model, v)
     free = [i for i, n in enumerate(names) if not n.startswith("delta")]
     springs = _springs(model, names, v)
-    q = np.zeros(len(names))
+    # everything the iteration reads: a search over an effect's parameters asks for the same
+    # equilibrium thousands of times
+    key = (model, tol, max_iter, p.tobytes(), springs.tobytes(), float(v["g"]),
+           tuple(float(v[spec["mass"]]) for spec in _BODIES[model].values()))
+    if key in _EQUILIBRIA:
+        return _EQUILIBRIA[key].copy()
+    q = _newton(model, v, p, free, springs, tol, max_iter)
+    if len(_EQUILIBRIA) > 4096:
+        _EQUILIBRIA.clear()
+    _EQUILIBRIA[key] = q.copy()
+    return q
+
+
+_EQUILIBRIA = {}
+
+
+def _newton(model, v, p, free, springs, tol, max_iter):
+    """Newton's method of :func:`equilibrium` from the untilted pendulum."""
+    q = np.zeros(len(springs))
     for _ in range(max_iter):
         grad = (_gravity_gradient(model, q, p, v) + springs @ q)[free]
         hess = (_gravity_hessian(model, q, p, v) + springs)[np.ix_(free, free)]
