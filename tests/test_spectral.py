@@ -396,6 +396,40 @@ def test_native_likelihood_equals_the_numpy_one(record, monkeypatch, model, effe
         assert np.allclose(F2, np.where(np.outer(rows, rows), F1, 0.0), rtol=1e-12, atol=0)
 
 
+def test_without_a_compiler_the_likelihood_falls_back_to_numpy(monkeypatch, tmp_path):
+    """No C source (or no gcc): peterfmu.fastlik.native() is None and the likelihood runs in numpy,
+    with no error; a compile that fails the same, leaving no half-written library in the cache."""
+    from peterfmu import fastlik
+    monkeypatch.setattr(fastlik, "_LIB", {})
+    monkeypatch.setattr(fastlik, "SOURCE", tmp_path / "missing.c")
+    assert fastlik.native() is None
+    bad = tmp_path / "bad.c"
+    bad.write_text("this is not C")
+    monkeypatch.setattr(fastlik, "_LIB", {})
+    monkeypatch.setattr(fastlik, "SOURCE", bad)
+    monkeypatch.setenv("PETERFMU_CACHE", str(tmp_path / "cache"))
+    assert fastlik.native() is None
+    assert not list((tmp_path / "cache").iterdir())  # the failed compile left nothing behind
+
+
+def test_native_likelihood_refuses_a_matrix_that_is_not_positive_definite():
+    """An expected matrix that lost definiteness (a trial step so extreme that round-off won) raises
+    numpy's LinAlgError naming the bin, as numpy's Cholesky does: the fits catch it."""
+    from peterfmu import fastlik
+    if fastlik.native() is None:
+        pytest.skip("no C compiler")
+    nc, nb = 2, 5
+    basis = fastlik.Arrays(V=(np.eye(nc), complex), mr=([0, 1], np.intc), mc=([0, 1], np.intc))
+    mval = np.ones((nb, 2), complex)
+    mval[3, 1] = -1.0  # bin 3: diag(1, -1)
+    P = fastlik.Arrays(P=(np.broadcast_to(np.eye(nc), (nb, nc, nc)), complex))
+    with pytest.raises(np.linalg.LinAlgError, match="not positive definite at bin 3"):
+        fastlik.whittle_terms(basis, mval, P)
+    mval[3, 1] = 1.0
+    terms, _, _ = fastlik.whittle_terms(basis, mval, P)
+    assert np.allclose(terms, 2.0)  # log det I + tr(I^-1 I)
+
+
 def _values(model, effect, params):
     from peterfmu.effects import resolve
     from peterfmu.parameters import Values

@@ -39,6 +39,7 @@ def _compile() -> ctypes.CDLL | None:
         return None
     for d in (_cache_dir(), Path(tempfile.gettempdir()) / "peterfmu-cache"):
         lib = d / f"whittle-{tag}.so"
+        tmp = None
         try:
             if not lib.exists():
                 d.mkdir(parents=True, exist_ok=True)
@@ -47,9 +48,13 @@ def _compile() -> ctypes.CDLL | None:
                 subprocess.run(["gcc", *FLAGS, "-o", tmp, str(SOURCE), "-lm"],
                                check=True, capture_output=True, timeout=120)
                 os.replace(tmp, lib)  # atomic: parallel first uses (pytest, workers) each write their own
+                tmp = None
             return ctypes.CDLL(str(lib))
         except (OSError, subprocess.SubprocessError):
             continue
+        finally:
+            if tmp is not None and os.path.exists(tmp):
+                os.remove(tmp)
     return None
 
 
