@@ -118,8 +118,12 @@ class LinearModel:
         minv_k = np.linalg.solve(self.M, self.K)
         minv_c = np.linalg.solve(self.M, self.C)
         minv_b = np.linalg.solve(self.M, self.B)
-        A = np.block([[np.zeros((n, n)), np.eye(n)], [-minv_k, -minv_c]])
-        Bs = np.vstack([np.zeros((n, self.B.shape[1])), minv_b])
+        A = np.zeros((2 * n, 2 * n))  # [[0, I], [-M^-1 K, -M^-1 C]] (np.block took 0.2 ms of a search point's 1.7)
+        A[:n, n:] = np.eye(n)
+        A[n:, :n] = -minv_k
+        A[n:, n:] = -minv_c
+        Bs = np.zeros((2 * n, self.B.shape[1]))
+        Bs[n:] = minv_b
         Cs = np.hstack([self.Cq, self.Cv])
         return A, Bs, Cs, np.zeros((Cs.shape[0], Bs.shape[1]))
 
