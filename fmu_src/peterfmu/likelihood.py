@@ -381,10 +381,12 @@ class Whittle:
         return members, U, Ui, (Uc, Up), (Uic, Uip)
 
     def _entries(self, m: Modal, ker, nf: NuisanceFit, derivative=False):
-        """S_b = V M_b V^H as the basis V = (c_1..c_m, conj(c_1)..conj(c_m), unit vectors of the
-        channels) and the nonzero entries (row, column, value per bin) of M_b, term by term as in
-        :meth:`expected`; with ``derivative`` also those of dM_b / dx_k, each with its parameter k,
-        as in :meth:`derivatives` (for the native likelihood, :mod:`peterfmu.fastlik`)."""
+        """S_b = V M_b V^H for the native likelihood (:mod:`peterfmu.fastlik`), term by term as in
+        :meth:`expected`: the basis V = (c_1..c_m, conj(c_1)..conj(c_m), the channels' unit vectors)
+        with the rows and columns of M_b's nonzero entries (``fastlik.Arrays``, kept with the model),
+        and the entries' values (nb, entries); with ``derivative`` also the values of dM_b / dx_k's
+        entries, in the order of :func:`_entry_index` (sorted by parameter k, as in
+        :meth:`derivatives`)."""
         nm, nc = len(m.poles), m.vectors.shape[0]
         nb = ker.ringdown.shape[0]
         lo, hi = self.pairs(m)
