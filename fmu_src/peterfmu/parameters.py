@@ -200,7 +200,9 @@ class Values:
     """Rows contributed by effects (see :mod:`peterfmu.effects`)."""
 
     def __post_init__(self):
-        rows = {p.name: p for p in table(self.model)}
+        if self.model not in _ROWS:
+            _ROWS[self.model] = {p.name: p for p in table(self.model)}
+        rows = dict(_ROWS[self.model])
         rows.update({p.name: p for p in self.extra})
         self.rows = rows
         for name, value in self.overrides.items():
@@ -216,7 +218,9 @@ class Values:
             self.values[name] = bool(v) if p.kind == "bool" else float(v)
         for name, p in rows.items():
             if name not in self.values:
-                self.values[name] = float(eval(p.derived, {}, dict(self.values)))  # noqa: S307 (table text)
+                if p.derived not in _DERIVED:  # (compiled once: a search builds thousands of Values)
+                    _DERIVED[p.derived] = compile(p.derived, f"<derived {name}>", "eval")
+                self.values[name] = float(eval(_DERIVED[p.derived], {}, dict(self.values)))  # noqa: S307 (table text)
                 p.check(self.values[name])
         check_consistency(self.values)
 
@@ -228,6 +232,12 @@ class Values:
 
     def __getitem__(self, name):
         return self.values[name]
+
+
+_ROWS = {}
+"""The table's rows of each model by name (:class:`Values`)."""
+_DERIVED = {}
+"""The derived defaults' expressions, compiled."""
 
 
 def check_consistency(v: dict) -> None:
