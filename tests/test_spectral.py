@@ -419,14 +419,15 @@ def test_native_likelihood_refuses_a_matrix_that_is_not_positive_definite():
     if fastlik.native() is None:
         pytest.skip("no C compiler")
     nc, nb = 2, 5
-    basis = fastlik.Arrays(V=(np.eye(nc), complex), mr=([0, 1], np.intc), mc=([0, 1], np.intc))
-    mval = np.ones((nb, 2), complex)
-    mval[3, 1] = -1.0  # bin 3: diag(1, -1)
+    basis = fastlik.Arrays(V=(np.eye(nc), complex), mr=([0, 1], np.intc), mc=([0, 1], np.intc),
+                           mk=([0, 1], np.intc))
+    kt = np.ones((nb, 2), complex)
+    kt[3, 1] = -1.0  # bin 3: diag(1, -1)
     P = fastlik.Arrays(P=(np.broadcast_to(np.eye(nc), (nb, nc, nc)), complex))
     with pytest.raises(np.linalg.LinAlgError, match="not positive definite at bin 3"):
-        fastlik.whittle_terms(basis, mval, P)
-    mval[3, 1] = 1.0
-    terms, _, _ = fastlik.whittle_terms(basis, mval, P)
+        fastlik.whittle_terms(basis, fastlik.Arrays(kt=(kt, complex)), np.ones(2), P)
+    kt[3, 1] = 1.0
+    terms, _, _ = fastlik.whittle_terms(basis, fastlik.Arrays(kt=(kt, complex)), np.ones(2), P)
     assert np.allclose(terms, 2.0)  # log det I + tr(I^-1 I)
 
 

@@ -68,8 +68,8 @@ def native():
         if lib is not None:
             f = lib.pf_whittle
             f.restype = ctypes.c_int
-            f.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p] + [ctypes.c_int] + [ctypes.c_void_p] * 5 \
-                + [ctypes.c_int] * 2 + [ctypes.c_void_p] * 6
+            f.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p] + [ctypes.c_int] + [ctypes.c_void_p] * 3 \
+                + [ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_int] * 2 + [ctypes.c_void_p] * 7
         _LIB["f"] = f
     return _LIB["f"]
 
@@ -85,26 +85,28 @@ class Arrays:
             setattr(self, name + "_ptr", a.ctypes.data)
 
 
-def whittle_terms(basis: Arrays, mval, P: Arrays, dval=None, index: Arrays = None, npar=0):
-    """Per-bin log det S + tr(S^-1 P) (nb,) for S = V M V^H (``basis``: ``V``, the entries' rows
-    ``mr`` and columns ``mc``; ``mval`` (nb, entries) complex; ``P``: the Welch matrices ``P``), and
-    with ``dval`` (nb, entries) at ``index`` (``dk``, ``dr``, ``dc``; sorted by dk, then dc) also the
-    K_k as real vectors (npar, nb * nc^2) and I - Q likewise (nb * nc^2,) (see ``whittle.c``).
-    Raises numpy.linalg.LinAlgError where an S is not positive definite."""
+def whittle_terms(basis: Arrays, table: Arrays, mcoef, P: Arrays, dcoef=None, index: Arrays = None, npar=0):
+    """Per-bin log det S + tr(S^-1 P) (nb,) for S = V M V^H: ``basis`` holds ``V`` and the rows
+    ``mr``, columns ``mc`` and kernel-table columns ``mk`` of M's entries, whose values are
+    ``mcoef`` (complex, one per entry) times those columns of ``table.kt`` (nb, nk); ``P``: the
+    Welch matrices ``P``. With ``dcoef`` at ``index`` (``dk``, ``dr``, ``dc``, ``dkk``; sorted by dk,
+    then dc) also the K_k as real vectors (npar, nb * nc^2) and I - Q likewise (nb * nc^2,) (see
+    ``whittle.c``). Raises numpy.linalg.LinAlgError where an S is not positive definite."""
     f = native()
     nb, nc = P.P.shape[0], P.P.shape[1]
-    mval = np.ascontiguousarray(mval, complex)  # (a column selection comes out in Fortran order)
-    dval = None if dval is None else np.ascontiguousarray(dval, complex)
+    mcoef = np.ascontiguousarray(mcoef, complex)
     terms = np.empty(nb)
+    nd = 0
     kr = q = None
-    nd, dk = 0, None
-    if dval is not None:
+    if dcoef is not None:
+        dcoef = np.ascontiguousarray(dcoef, complex)
         nd = len(index.dk)
         kr = np.empty((npar, nb * nc * nc))
         q = np.empty(nb * nc * nc)
-    status = f(nb, nc, basis.V.shape[1], basis.V_ptr, len(basis.mr), basis.mr_ptr, basis.mc_ptr, mval.ctypes.data,
-               P.P_ptr, terms.ctypes.data, nd, npar, *((index.dk_ptr, index.dr_ptr, index.dc_ptr, dval.ctypes.data,
-                                                        kr.ctypes.data, q.ctypes.data) if nd else (None,) * 6))
+    status = f(nb, nc, basis.V.shape[1], basis.V_ptr, len(basis.mr), basis.mr_ptr, basis.mc_ptr, table.kt_ptr,
+               table.kt.shape[1], basis.mk_ptr, mcoef.ctypes.data, P.P_ptr, terms.ctypes.data, nd, npar,
+               *((index.dk_ptr, index.dr_ptr, index.dc_ptr, index.dkk_ptr, dcoef.ctypes.data, kr.ctypes.data,
+                  q.ctypes.data) if nd else (None,) * 7))
     if status != 0:
         raise np.linalg.LinAlgError(f"expected Welch matrix not positive definite at bin {status - 1}"
                                     if status > 0 else "too many channels or modes for the native likelihood")

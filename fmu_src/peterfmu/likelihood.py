@@ -382,89 +382,65 @@ class Whittle:
 
     def _entries(self, m: Modal, ker, nf: NuisanceFit, derivative=False):
         """S_b = V M_b V^H for the native likelihood (:mod:`peterfmu.fastlik`), term by term as in
-        :meth:`expected`: the basis V = (c_1..c_m, conj(c_1)..conj(c_m), the channels' unit vectors)
-        with the rows and columns of M_b's nonzero entries (``fastlik.Arrays``, kept with the model),
-        and the entries' values (nb, entries); with ``derivative`` also the values of dM_b / dx_k's
-        entries, in the order of :func:`_entry_index` (sorted by parameter k, as in
-        :meth:`derivatives`)."""
+        :meth:`expected`: each nonzero entry of M_b is a coefficient (from the nuisance) times a
+        column of the kernel table (the line shapes, kept with the kernels). Returns the basis V =
+        (c_1..c_m, conj(c_1)..conj(c_m), the channels' unit vectors) with the entries' rows, columns
+        and table columns (``fastlik.Arrays``, kept with the model), the table, and the entries'
+        coefficients; with ``derivative`` also those of dM_b / dx_k's entries, in the order of
+        :func:`_entry_index` (sorted by parameter k, as in :meth:`derivatives`)."""
         nm, nc = len(m.poles), m.vectors.shape[0]
-        nb = ker.ringdown.shape[0]
         lo, hi = self.pairs(m)
         npair = lo.size
         key = ("entries", self.s.df)
         if key not in m.cache:
             idx = _entry_index(nm, nc, lo, hi)
             c = m.vectors
-            basis = fastlik.Arrays(V=(np.hstack([c, c.conj(), np.eye(nc)]), complex), mr=(idx[1], np.intc),
-                                   mc=(idx[2], np.intc))
-            m.cache[key] = (basis,) + idx
-        basis, members, _, _, (dk, dr, dc), order = m.cache[key]
+            basis = fastlik.Arrays(V=(np.hstack([c, c.conj(), np.eye(nc)]), complex), mr=(idx.mr, np.intc),
+                                   mc=(idx.mc, np.intc), mk=(idx.mk, np.intc))
+            m.cache[key] = (basis, idx)
+        basis, idx = m.cache[key]
+        if not hasattr(ker, "table"):  # (kept with the kernels: the same for every nuisance)
+            ker.table = fastlik.Arrays(kt=(_kernel_table(ker, lo, hi), complex))
         p, s2 = np.exp(nf.log_p), np.exp(nf.log_s2)
         solo = np.ones(nm)
-        solo[members] = 0.0
+        solo[idx.members] = 0.0
         r, dr_du, dr_dv = _coherent(p, nf.phase, derivative)
         ps = p * solo
-        rc = ker.ringdown_cross
+        ks2 = m.kappa * s2
         noise = np.exp(nf.log_noise) * self.wp
-        n4, q = 4 * nm, 16 * npair
-        if not hasattr(ker, "both"):  # (kept with the kernels) the mode's and its mirror's, side by side
-            ker.both = (np.hstack([ker.ringdown, ker.ringdown_image]), np.hstack([ker.driven, ker.driven_image]))
-        ring, driven = ker.both
-        ring_p, driven_s = ring * np.concatenate([ps, ps]), driven * np.concatenate([s2, s2])
-        rc_r, cross_s = rc * r, ker.cross * (m.kappa * s2)
-        M = np.empty((nb, n4 + nc + q), complex)
-        np.add(ring_p, driven_s, out=M[:, :2 * nm])               # c c^H, conj(c) c^T
-        np.add(cross_s, rc_r, out=M[:, 2 * nm:3 * nm])            # c c^T
-        np.conj(M[:, 2 * nm:3 * nm], out=M[:, 3 * nm:n4])
-        M[:, n4:n4 + nc] = noise
+        # M: ringdown p and driven s2 on c c^H and conj(c) c^T, the driven and carried-in cross terms
+        # on c c^T and their conjugates on conj(c) c^H, the sensor noise, the pairs' latent vectors
+        parts = [ps, ps, s2, s2, ks2, r, np.conj(ks2), np.conj(r), noise]
         if npair:
             chi, psi = nf.pair
             c_, s_, e = np.cos(chi), np.sin(chi), np.exp(1j * psi)
-            pc = p[members]
-            if not hasattr(ker, "pair_amplitudes"):  # (kept with the kernels: the same for every nuisance)
-                i2, j2 = np.repeat(lo, 2), np.repeat(hi, 2)
-                D, Di = ker.amplitude, ker.amplitude_image
-                ker.pair_amplitudes = np.stack([D[:, i2], D[:, j2], Di[:, i2], Di[:, j2]])
-            DD = ker.pair_amplitudes
-
-            def latent(coef):
-                """Column 2 k + col of pair k's latent vectors, a D_i c_i + b D_j c_j, and their mirror,
-                conj(a) D'_i conj(c_i) + conj(b) D'_j conj(c_j): the four coefficients (4, nb, 2 npair)."""
-                a, b = coef[0].T.ravel(), coef[1].T.ravel()
-                return DD * np.array([a, b, np.conj(a), np.conj(b)])[:, None, :]
-
+            pc = p[idx.members]
             X, Y = [0, 0, 1, 1, 2, 2, 3, 3], [0, 1, 0, 1, 2, 3, 2, 3]  # (i, i), (i, j), (j, i), (j, j), mirror
 
-            def rank_one(out, u, du=None):  # pc u u^H, or its derivative pc (du u^H + u du^H), entry by entry
+            def latent(coef):
+                """Column 2 k + col of pair k's latent vectors, a D_i c_i + b D_j c_j, and of their
+                mirror, conj(a) D'_i conj(c_i) + conj(b) D'_j conj(c_j): (a, b, conj a, conj b)."""
+                a, b = coef[0].T.ravel(), coef[1].T.ravel()
+                return np.array([a, b, np.conj(a), np.conj(b)])
+
+            def rank_one(u, du=None):  # pc u u^H, or its derivative pc (du u^H + u du^H), entry by entry
                 z = u[X] * np.conj(u[Y]) if du is None else du[X] * np.conj(u[Y]) + u[X] * np.conj(du[Y])
-                out[...] = (pc * z).transpose(1, 0, 2).reshape(nb, -1)
+                return (pc * z).ravel()
 
             U = latent(np.array([[c_, -s_ / e], [e * s_, c_]]))
-            rank_one(M[:, n4 + nc:], U)
+            pair = rank_one(U)
+            parts.append(pair)
+        mcoef = np.concatenate(parts).astype(complex)
         if not derivative:
-            return basis, M
-        dM = np.empty((nb, len(dk)), complex)
-        dM[:, :2 * nm] = ring_p                                 # log p
-        dM[:, 2 * nm:3 * nm] = rc_r
-        np.conj(rc_r, out=dM[:, 3 * nm:n4])
-        dM[:, n4:n4 + 2 * nm] = driven_s                        # log s2
-        dM[:, n4 + 2 * nm:n4 + 3 * nm] = cross_s
-        np.conj(cross_s, out=dM[:, n4 + 3 * nm:2 * n4])
-        k = 2 * n4
-        dM[:, k:k + nc] = noise                                 # log noise
-        k += nc
-        for dr_ in (dr_du, dr_dv):                              # u, v
-            np.multiply(rc, dr_, out=dM[:, k:k + nm])
-            np.conj(dM[:, k:k + nm], out=dM[:, k + nm:k + 2 * nm])
-            k += 2 * nm
+            return basis, ker.table, mcoef
+        parts = [ps, ps, r, np.conj(r), s2, s2, ks2, np.conj(ks2), noise,   # log p, log s2, log noise
+                 dr_du, np.conj(dr_du), dr_dv, np.conj(dr_dv)]               # u, v
         if npair:
-            dM[:, k:k + q] = M[:, n4 + nc:]                     # the members' log p
-            k += q
-            for coef in (np.array([[-s_, -c_ / e], [e * c_, -s_]]),             # chi
+            parts.append(pair)                                               # the members' log p
+            for coef in (np.array([[-s_, -c_ / e], [e * c_, -s_]]),           # chi
                          np.array([[0 * c_, 1j * s_ / e], [1j * e * s_, 0 * c_]])):  # psi
-                rank_one(dM[:, k:k + q], U, latent(coef))
-                k += q
-        return basis, M, dM[:, order]
+                parts.append(rank_one(U, latent(coef)))
+        return basis, ker.table, mcoef, np.concatenate(parts).astype(complex)[idx.order]
 
     def _native_ll(self, terms, nf):
         """The log-likelihood from the C loop's per-bin terms, with the noise-only bins' share (its
@@ -531,7 +507,7 @@ class Whittle:
         """:meth:`loglike` from the native likelihood (:mod:`peterfmu.fastlik`)."""
         if not (grad or fisher):
             return parts[0] if parts is not None else self.parts(m, ker, nf)[0]
-        basis, M, dM = self._entries(m, ker, nf, derivative=True)
+        basis, table, mcoef, dcoef = self._entries(m, ker, nf, derivative=True)
         nm, nc = len(m.poles), m.vectors.shape[0]
         npar = len(nf.vector())
         r = np.ones(npar, bool) if rows is None else np.asarray(rows, bool)
@@ -539,12 +515,13 @@ class Whittle:
         # within r: K and the gradient come out for those alone
         key = ("rows", self.s.df, r.tobytes())
         if key not in m.cache:
-            dk, dr, dc = m.cache[("entries", self.s.df)][4]
-            sel = np.flatnonzero(r[dk])
-            m.cache[key] = (sel, fastlik.Arrays(dk=((np.cumsum(r) - 1)[dk[sel]], np.intc), dr=(dr[sel], np.intc),
-                                                dc=(dc[sel], np.intc)))
+            idx = m.cache[("entries", self.s.df)][1]
+            sel = np.flatnonzero(r[idx.dk])
+            m.cache[key] = (sel, fastlik.Arrays(dk=((np.cumsum(r) - 1)[idx.dk[sel]], np.intc), dr=(idx.dr[sel], np.intc),
+                                                dc=(idx.dc[sel], np.intc), dkk=(idx.dkk[sel], np.intc)))
         sel, index = m.cache[key]
-        terms, kr, q = fastlik.whittle_terms(basis, M, self._P, dM if r.all() else dM[:, sel], index, int(r.sum()))
+        terms, kr, q = fastlik.whittle_terms(basis, table, mcoef, self._P, dcoef if r.all() else dcoef[sel], index,
+                                             int(r.sum()))
         ll = self._native_ll(terms, nf)
         noise = np.exp(nf.log_noise) * self.wp
         g = np.zeros(npar)
@@ -789,31 +766,75 @@ class Whittle:
 _ENTRY_INDEX = {}
 
 
-def _entry_index(nm, nc, lo, hi):
-    """The fixed part of :meth:`Whittle._entries` for ``nm`` modes, ``nc`` channels and the mode
-    pairs (``lo``, ``hi``): the paired modes, the rows and columns of M's entries, and those of
-    dM's, each with its parameter, sorted by parameter, then column (the order the C code sums
-    them in; ``order``: that sort of the entries as :meth:`Whittle._entries` writes them)."""
+@dataclass
+class _EntryIndex:
+    """The fixed part of :meth:`Whittle._entries` for one shape of model: the paired modes; M's
+    entries' rows, columns and kernel-table columns (:func:`_kernel_table`); dM's, each with its
+    parameter, sorted by parameter, then column (``order``: that sort of the coefficients as
+    :meth:`Whittle._entries` writes them; the C code sums each run of one column into one outer
+    product)."""
+
+    members: np.ndarray
+    mr: np.ndarray
+    mc: np.ndarray
+    mk: np.ndarray
+    dk: np.ndarray
+    dr: np.ndarray
+    dc: np.ndarray
+    dkk: np.ndarray
+    order: np.ndarray
+
+
+def _entry_index(nm, nc, lo, hi) -> _EntryIndex:
+    """:class:`_EntryIndex` for ``nm`` modes, ``nc`` channels and the mode pairs (``lo``, ``hi``)."""
     key = (nm, nc, lo.tobytes(), hi.tobytes())
     if key in _ENTRY_INDEX:
         return _ENTRY_INDEX[key]
+    npair = len(lo)
     members = np.ravel(np.column_stack([lo, hi])).astype(int)
     i, n2, ch = np.arange(nm), 2 * nm, 2 * nm + np.arange(nc)
-    br, bc = np.concatenate([i, nm + i, i, nm + i]), np.concatenate([i, nm + i, nm + i, i])  # e1, e2, x, conj(x)
+    ring, driven, cross, ccross, rc, crc, one, pair = (0, 2 * nm, 4 * nm, 5 * nm, 6 * nm, 7 * nm, 8 * nm,
+                                                       8 * nm + 1)  # the kernel table's columns
+    dg, up, dn = np.concatenate([i, nm + i]), (i, nm + i), (nm + i, i)  # c c^H & conj(c) c^T; c c^T; conj(c) c^H
     i2, j2 = np.repeat(lo, 2), np.repeat(hi, 2)
     pr = np.concatenate([i2, i2, j2, j2, nm + i2, nm + i2, nm + j2, nm + j2])
     pcl = np.concatenate([i2, j2, i2, j2, nm + i2, nm + j2, nm + i2, nm + j2])
-    mr, mc = np.concatenate([br, ch, pr]), np.concatenate([bc, ch, pcl])
-    npair = len(lo)
+    kp = pair + np.arange(16 * npair)
+    # M, in the order of Whittle._entries' coefficients
+    mr = np.concatenate([dg, dg, up[0], up[0], dn[0], dn[0], ch, pr])
+    mc = np.concatenate([dg, dg, up[1], up[1], dn[1], dn[1], ch, pcl])
+    mk = np.concatenate([ring + np.arange(2 * nm), driven + np.arange(2 * nm), cross + i, rc + i, ccross + i,
+                         crc + i, np.full(nc, one), kp])
+    # dM: log p, log s2 (each: the diagonal pair, then c c^T, then conj(c) c^H), log noise, u, v,
+    # the members' log p, chi, psi
     k_pair = 4 * nm + nc + np.arange(2 * npair) // 2
-    dk = np.concatenate([np.tile(i, 4), nm + np.tile(i, 4), ch, n2 + nc + np.tile(i, 2), n2 + nc + nm + np.tile(i, 2),
-                         np.tile(members, 8), np.tile(k_pair, 8), np.tile(k_pair + npair, 8)])
-    uv_r, uv_c = np.concatenate([i, nm + i]), np.concatenate([nm + i, i])
-    dr = np.concatenate([br, br, ch, uv_r, uv_r, pr, pr, pr])
-    dc = np.concatenate([bc, bc, ch, uv_c, uv_c, pcl, pcl, pcl])
-    order = np.lexsort((dc, dk))  # by parameter, then column: the C code sums each run into one outer product
-    _ENTRY_INDEX[key] = out = (members, mr, mc, (dk[order], dr[order], dc[order]), order)
+    dk = np.concatenate([i, i, i, i, nm + i, nm + i, nm + i, nm + i, ch, n2 + nc + np.tile(i, 2),
+                         n2 + nc + nm + np.tile(i, 2), np.tile(members, 8), np.tile(k_pair, 8),
+                         np.tile(k_pair + npair, 8)])
+    rows4, cols4 = np.concatenate([dg, up[0], dn[0]]), np.concatenate([dg, up[1], dn[1]])
+    uv_r, uv_c = np.concatenate([up[0], dn[0]]), np.concatenate([up[1], dn[1]])
+    dr = np.concatenate([rows4, rows4, ch, uv_r, uv_r, pr, pr, pr])
+    dc = np.concatenate([cols4, cols4, ch, uv_c, uv_c, pcl, pcl, pcl])
+    dkk = np.concatenate([ring + np.arange(2 * nm), rc + i, crc + i, driven + np.arange(2 * nm), cross + i,
+                          ccross + i, np.full(nc, one), rc + i, crc + i, rc + i, crc + i, kp, kp, kp])
+    order = np.lexsort((dc, dk))
+    _ENTRY_INDEX[key] = out = _EntryIndex(members, mr, mc, mk, dk[order], dr[order], dc[order], dkk[order], order)
     return out
+
+
+def _kernel_table(ker, lo, hi) -> np.ndarray:
+    """The line shapes M's entries are multiples of, (nb, 8 m + 1 + 16 npairs): ringdown and driven
+    kernels of each mode and its mirror, the driven and carried-in cross terms and their conjugates,
+    a column of ones (the sensor noise), and for each close pair the products D_x conj(D_y) of the
+    amplitudes in its latent vectors (:meth:`Whittle._entries`)."""
+    i2, j2 = np.repeat(lo, 2), np.repeat(hi, 2)
+    D, Di = ker.amplitude, ker.amplitude_image
+    DD = np.stack([D[:, i2], D[:, j2], Di[:, i2], Di[:, j2]])
+    X, Y = [0, 0, 1, 1, 2, 2, 3, 3], [0, 1, 0, 1, 2, 3, 2, 3]
+    pair = (DD[X] * np.conj(DD[Y])).transpose(1, 0, 2).reshape(len(D), -1)
+    return np.hstack([ker.ringdown, ker.ringdown_image, ker.driven, ker.driven_image, ker.cross,
+                      np.conj(ker.cross), ker.ringdown_cross, np.conj(ker.ringdown_cross),
+                      np.ones((len(D), 1)), pair])
 
 
 def _coherent(p, phase, derivative=True):

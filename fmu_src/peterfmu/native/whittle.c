@@ -57,14 +57,16 @@ static void forward(int n, const cv *L, const double (*dinv)[NL], const cv *x, c
 }
 
 /* Returns 0, or 1 + the bin where S was not positive definite (-1: too many channels or modes).
- * V: nc x nv (interleaved complex); entries of M: mr, mc (nent), mval (nb x nent); P: nb x nc x nc;
+ * V: nc x nv (interleaved complex); entries of M: mr, mc (nent), their values a coefficient times a
+ * column of the kernel table kt (nb x nk): mcoef[e] kt[b, mk[e]]; P: nb x nc x nc;
  * out: terms[b] = log det S_b + tr(S_b^-1 P_b).
- * With nd > 0 also the derivatives: dk, dr, dc (nd), dval (nb x nd), npar parameters:
+ * With nd > 0 also the derivatives: dk, dr, dc (nd), values dcoef[e] kt[b, dkk[e]], npar parameters:
  * kr (npar x nb x nc^2) the K_k as real vectors, q (nb x nc^2) I - Q likewise; the derivative
  * entries sorted by parameter, then column (each run of one (k, c) is one outer product). */
 int pf_whittle(int nb, int nc, int nv, const double *V, int nent, const int *mr, const int *mc,
-               const double *mval, const double *P, double *terms, int nd, int npar, const int *dk,
-               const int *dr, const int *dc, const double *dval, double *kr, double *q)
+               const double *kt, int nk, const int *mk, const double *mcoef, const double *P, double *terms,
+               int nd, int npar, const int *dk, const int *dr, const int *dc, const int *dkk,
+               const double *dcoef, double *kr, double *q)
 {
     if (nc > NCMAX || nv > NVMAX) return -1;
     const int nc2 = nc * nc;
@@ -89,7 +91,12 @@ int pf_whittle(int nb, int nc, int nv, const double *V, int nent, const int *mr,
         for (int i = 0; i < nv * nc; ++i) cv_zero(&A[i]);
         for (int e = 0; e < nent; ++e) {
             cv w;
-            LANES { const double *z = mval + 2 * ((size_t)lane_bin[l] * nent + e); w.re[l] = z[0]; w.im[l] = z[1]; }
+            const double cr = mcoef[2 * e], ci = mcoef[2 * e + 1];
+            LANES {
+                const double *z = kt + 2 * ((size_t)lane_bin[l] * nk + mk[e]);
+                w.re[l] = cr * z[0] - ci * z[1];
+                w.im[l] = cr * z[1] + ci * z[0];
+            }
             const int r = mr[e];
             cv *a = A + mc[e] * nc;
             for (int i = 0; i < nc; ++i) cv_axpy_s(&a[i], &w, V[2 * (i * nv + r)], V[2 * (i * nv + r) + 1]);
@@ -170,7 +177,12 @@ int pf_whittle(int nb, int nc, int nv, const double *V, int nent, const int *mr,
                 for (int i = 0; i < nc; ++i) cv_zero(&col[i]);
                 for (; e1 < nd && dk[e1] == k && dc[e1] == dc[e0]; ++e1) {
                     cv w;
-                    LANES { const double *z = dval + 2 * ((size_t)lane_bin[l] * nd + e1); w.re[l] = z[0]; w.im[l] = z[1]; }
+                    const double cr = dcoef[2 * e1], ci = dcoef[2 * e1 + 1];
+                    LANES {
+                        const double *z = kt + 2 * ((size_t)lane_bin[l] * nk + dkk[e1]);
+                        w.re[l] = cr * z[0] - ci * z[1];
+                        w.im[l] = cr * z[1] + ci * z[0];
+                    }
                     const cv *xr = Vt + dr[e1] * nc;
                     for (int i = 0; i < nc; ++i) {
                         LANES {
