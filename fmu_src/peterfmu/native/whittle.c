@@ -46,6 +46,18 @@ static inline void cv_sub_uv(cv *a, const cv *u, const cv *v)
     LANES { a->re[l] -= u->re[l] * v->re[l] - u->im[l] * v->im[l]; a->im[l] -= u->re[l] * v->im[l] + u->im[l] * v->re[l]; }
 }
 
+/* w = an entry's value in each lane's bin: its coefficient coef (complex) times column k of the
+ * kernel table kt (nb x nk, complex) */
+static inline void entry(cv *w, const double *coef, const double *kt, int nk, int k, const int *lane_bin)
+{
+    const double cr = coef[0], ci = coef[1];
+    LANES {
+        const double *z = kt + 2 * ((size_t)lane_bin[l] * nk + k);
+        w->re[l] = cr * z[0] - ci * z[1];
+        w->im[l] = cr * z[1] + ci * z[0];
+    }
+}
+
 /* y = L^-1 x (L lower, its diagonal real and inverted in dinv) */
 static void forward(int n, const cv *L, const double (*dinv)[NL], const cv *x, cv *y)
 {
@@ -91,12 +103,7 @@ int pf_whittle(int nb, int nc, int nv, const double *V, int nent, const int *mr,
         for (int i = 0; i < nv * nc; ++i) cv_zero(&A[i]);
         for (int e = 0; e < nent; ++e) {
             cv w;
-            const double cr = mcoef[2 * e], ci = mcoef[2 * e + 1];
-            LANES {
-                const double *z = kt + 2 * ((size_t)lane_bin[l] * nk + mk[e]);
-                w.re[l] = cr * z[0] - ci * z[1];
-                w.im[l] = cr * z[1] + ci * z[0];
-            }
+            entry(&w, mcoef + 2 * e, kt, nk, mk[e], lane_bin);
             const int r = mr[e];
             cv *a = A + mc[e] * nc;
             for (int i = 0; i < nc; ++i) cv_axpy_s(&a[i], &w, V[2 * (i * nv + r)], V[2 * (i * nv + r) + 1]);
@@ -177,12 +184,7 @@ int pf_whittle(int nb, int nc, int nv, const double *V, int nent, const int *mr,
                 for (int i = 0; i < nc; ++i) cv_zero(&col[i]);
                 for (; e1 < nd && dk[e1] == k && dc[e1] == dc[e0]; ++e1) {
                     cv w;
-                    const double cr = dcoef[2 * e1], ci = dcoef[2 * e1 + 1];
-                    LANES {
-                        const double *z = kt + 2 * ((size_t)lane_bin[l] * nk + dkk[e1]);
-                        w.re[l] = cr * z[0] - ci * z[1];
-                        w.im[l] = cr * z[1] + ci * z[0];
-                    }
+                    entry(&w, dcoef + 2 * e1, kt, nk, dkk[e1], lane_bin);
                     const cv *xr = Vt + dr[e1] * nc;
                     for (int i = 0; i < nc; ++i) {
                         LANES {
