@@ -4,7 +4,7 @@ use and loaded with ctypes; :mod:`peterfmu.likelihood` falls back to numpy where
 Why: a line-core nuisance fit works on ~100 bins of 6 x 6 matrices, where numpy's per-call cost,
 not arithmetic, set the time (~30 ms a fit, thousands of fits per diagnosis). The library is cached
 under ``$PETERFMU_CACHE`` (default ``$XDG_CACHE_HOME/peterfmu`` or ``~/.cache/peterfmu``), keyed
-by the source's hash. ``PETERFMU_NATIVE=0`` turns it off (the numpy path is the reference the
+by the source's hash and gcc's flags. ``PETERFMU_NATIVE=0`` turns it off (the numpy path is the reference the
 tests compare it with).
 """
 from __future__ import annotations

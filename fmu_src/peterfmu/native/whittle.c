@@ -3,7 +3,8 @@
  *
  * Per bin b the expected Welch matrix is S_b = V M_b V^H with V the basis (nc x nv: each mode's
  * readout c_m, its conjugate, the unit vectors of the channels) and M_b given by its nonzero
- * entries (row, column, value). With the Cholesky factor S = L L^H:
+ * entries (row, column, value), each value a coefficient times a column of a per-bin table of line
+ * shapes. With the Cholesky factor S = L L^H:
  *   log det S = 2 sum log L_ii,   tr(S^-1 P) = tr(Q),   Q = L^-1 P L^-H,
  * and for each nuisance parameter k with dS_k = V dM_k V^H (entries again)
  *   K_k = L^-1 dS_k L^-H,   tr(G dS_k) = <I - Q, K_k>,   tr(S^-1 dS_k S^-1 dS_l) = <K_k, K_l>,
