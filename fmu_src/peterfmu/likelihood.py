@@ -391,14 +391,7 @@ class Whittle:
         nm, nc = len(m.poles), m.vectors.shape[0]
         lo, hi = self.pairs(m)
         npair = lo.size
-        key = ("entries", self.s.df)
-        if key not in m.cache:
-            idx = _entry_index(nm, nc, lo, hi)
-            c = m.vectors
-            basis = fastlik.Arrays(V=(np.hstack([c, c.conj(), np.eye(nc)]), complex), mr=(idx.mr, np.intc),
-                                   mc=(idx.mc, np.intc), mk=(idx.mk, np.intc))
-            m.cache[key] = (basis, idx)
-        basis, idx = m.cache[key]
+        basis, idx = self._entry_layout(m)
         if not hasattr(ker, "table"):  # (kept with the kernels: the same for every nuisance)
             ker.table = fastlik.Arrays(kt=(_kernel_table(ker, lo, hi), complex))
         p, s2 = np.exp(nf.log_p), np.exp(nf.log_s2)
@@ -415,7 +408,7 @@ class Whittle:
             chi, psi = nf.pair
             c_, s_, e = np.cos(chi), np.sin(chi), np.exp(1j * psi)
             pc = p[idx.members]
-            X, Y = [0, 0, 1, 1, 2, 2, 3, 3], [0, 1, 0, 1, 2, 3, 2, 3]  # (i, i), (i, j), (j, i), (j, j), mirror
+            X, Y = _PAIR_ENTRIES
 
             def latent(coef):
                 """Column 2 k + col of pair k's latent vectors, a D_i c_i + b D_j c_j, and of their
@@ -441,6 +434,19 @@ class Whittle:
                          np.array([[0 * c_, 1j * s_ / e], [1j * e * s_, 0 * c_]])):  # psi
                 parts.append(rank_one(U, latent(coef)))
         return basis, ker.table, mcoef, np.concatenate(parts).astype(complex)[idx.order]
+
+    def _entry_layout(self, m: Modal):
+        """The basis and :class:`_EntryIndex` of :meth:`_entries` for ``m`` (kept with the model)."""
+        key = ("entries", self.s.df)
+        if key not in m.cache:
+            lo, hi = self.pairs(m)
+            nc = m.vectors.shape[0]
+            idx = _entry_index(len(m.poles), nc, lo, hi)
+            c = m.vectors
+            basis = fastlik.Arrays(V=(np.hstack([c, c.conj(), np.eye(nc)]), complex), mr=(idx.mr, np.intc),
+                                   mc=(idx.mc, np.intc), mk=(idx.mk, np.intc))
+            m.cache[key] = (basis, idx)
+        return m.cache[key]
 
     def _native_ll(self, terms, nf):
         """The log-likelihood from the C loop's per-bin terms, with the noise-only bins' share (its
@@ -494,7 +500,7 @@ class Whittle:
         g = -self.weight * np.einsum("bij,kbji->k", G, dS).real
         nm = len(m.poles)
         k_noise = slice(2 * nm, 2 * nm + nc)
-        g[k_noise] -= self.weight * (self.n_rest - self.rest_diag / noise)
+        g[k_noise] -= self._rest_gradient(noise)
         if rows is not None:
             g = np.where(rows, g, 0.0)
         if not fisher:
@@ -515,7 +521,7 @@ class Whittle:
         # within r: K and the gradient come out for those alone
         key = ("rows", self.s.df, r.tobytes())
         if key not in m.cache:
-            idx = m.cache[("entries", self.s.df)][1]
+            idx = self._entry_layout(m)[1]
             sel = np.flatnonzero(r[idx.dk])
             m.cache[key] = (sel, fastlik.Arrays(dk=((np.cumsum(r) - 1)[idx.dk[sel]], np.intc), dr=(idx.dr[sel], np.intc),
                                                 dc=(idx.dc[sel], np.intc), dkk=(idx.dkk[sel], np.intc)))
@@ -527,7 +533,7 @@ class Whittle:
         g = np.zeros(npar)
         g[r] = -self.weight * (kr @ q)
         k_noise = slice(2 * nm, 2 * nm + nc)
-        g[k_noise] -= self.weight * (self.n_rest - self.rest_diag / noise)
+        g[k_noise] -= self._rest_gradient(noise)
         g[~r] = 0.0
         if not fisher:
             return ll, g
@@ -535,9 +541,7 @@ class Whittle:
         def information():
             F = np.zeros((npar, npar))
             F[np.ix_(r, r)] = self.weight * (kr @ kr.T)
-            noise_rows = np.flatnonzero(r[k_noise]) + 2 * nm
-            F[noise_rows, noise_rows] += self.weight * self.n_rest
-            return F
+            return self._add_rest_information(F, r, nm, k_noise)
         return (ll, g, information) if lazy else (ll, g, information())
 
     def _fisher(self, dS, Sinv, rows, nm, k_noise):
@@ -551,6 +555,14 @@ class Whittle:
         Tr = np.conj(J.transpose(0, 1, 3, 2), order="C").reshape(len(J), -1).view(np.float64)
         F = np.zeros((len(dS), len(dS)))
         F[np.ix_(rows, rows)] = self.weight * (Jr @ Tr.T)
+        return self._add_rest_information(F, rows, nm, k_noise)
+
+    def _rest_gradient(self, noise):
+        """The noise-only bins' share of -d loglike / d log noise (``noise``: variance x window power)."""
+        return self.weight * (self.n_rest - self.rest_diag / noise)
+
+    def _add_rest_information(self, F, rows, nm, k_noise):
+        """``F`` with the noise-only bins' share on the sensor-noise diagonal (of the ``rows`` kept)."""
         noise_rows = np.flatnonzero(rows[k_noise]) + 2 * nm
         F[noise_rows, noise_rows] += self.weight * self.n_rest
         return F
@@ -764,6 +776,11 @@ class Whittle:
 
 
 _ENTRY_INDEX = {}
+_PAIR_ENTRIES = ([0, 0, 1, 1, 2, 2, 3, 3], [0, 1, 0, 1, 2, 3, 2, 3])
+"""The entries (x, y) of a pair's u u^H, u = (a D_i c_i + b D_j c_j, and its mirror's
+conj(a) D'_i conj(c_i) + conj(b) D'_j conj(c_j)), over the coefficients' index 0..3 = (i, j, i',
+j'): (i, i), (i, j), (j, i), (j, j), then the mirror's; the index, the kernel table and the
+coefficients of :meth:`Whittle._entries` all follow this order."""
 
 
 @dataclass
@@ -797,8 +814,9 @@ def _entry_index(nm, nc, lo, hi) -> _EntryIndex:
                                                        8 * nm + 1)  # the kernel table's columns
     dg, up, dn = np.concatenate([i, nm + i]), (i, nm + i), (nm + i, i)  # c c^H & conj(c) c^T; c c^T; conj(c) c^H
     i2, j2 = np.repeat(lo, 2), np.repeat(hi, 2)
-    pr = np.concatenate([i2, i2, j2, j2, nm + i2, nm + i2, nm + j2, nm + j2])
-    pcl = np.concatenate([i2, j2, i2, j2, nm + i2, nm + j2, nm + i2, nm + j2])
+    latent_rows = (i2, j2, nm + i2, nm + j2)  # where each of a latent vector's coefficients sits in V
+    pr = np.concatenate([latent_rows[x] for x in _PAIR_ENTRIES[0]])
+    pcl = np.concatenate([latent_rows[y] for y in _PAIR_ENTRIES[1]])
     kp = pair + np.arange(16 * npair)
     # M, in the order of Whittle._entries' coefficients
     mr = np.concatenate([dg, dg, up[0], up[0], dn[0], dn[0], ch, pr])
@@ -830,7 +848,7 @@ def _kernel_table(ker, lo, hi) -> np.ndarray:
     i2, j2 = np.repeat(lo, 2), np.repeat(hi, 2)
     D, Di = ker.amplitude, ker.amplitude_image
     DD = np.stack([D[:, i2], D[:, j2], Di[:, i2], Di[:, j2]])
-    X, Y = [0, 0, 1, 1, 2, 2, 3, 3], [0, 1, 0, 1, 2, 3, 2, 3]
+    X, Y = _PAIR_ENTRIES
     pair = (DD[X] * np.conj(DD[Y])).transpose(1, 0, 2).reshape(len(D), -1)
     return np.hstack([ker.ringdown, ker.ringdown_image, ker.driven, ker.driven_image, ker.cross,
                       np.conj(ker.cross), ker.ringdown_cross, np.conj(ker.ringdown_cross),

@@ -35,10 +35,10 @@ static inline void cv_axpy_s(cv *a, const cv *w, double x, double y)
     LANES { a->re[l] += w->re[l] * x - w->im[l] * y; a->im[l] += w->re[l] * y + w->im[l] * x; }
 }
 
-/* a += u * conj(v) */
-static inline void cv_add_uvc(cv *a, const cv *u, const cv *v)
+/* a -= u * conj(v) */
+static inline void cv_sub_uvc(cv *a, const cv *u, const cv *v)
 {
-    LANES { a->re[l] += u->re[l] * v->re[l] + u->im[l] * v->im[l]; a->im[l] += u->im[l] * v->re[l] - u->re[l] * v->im[l]; }
+    LANES { a->re[l] -= u->re[l] * v->re[l] + u->im[l] * v->im[l]; a->im[l] -= u->im[l] * v->re[l] - u->re[l] * v->im[l]; }
 }
 
 /* a -= u * v */
@@ -130,12 +130,7 @@ int pf_whittle(int nb, int nc, int nv, const double *V, int nent, const int *mr,
             LANES { double s = sqrt(d[l] > 0.0 ? d[l] : 1.0); L[j * nc + j].re[l] = s; L[j * nc + j].im[l] = 0.0; dinv[j][l] = 1.0 / s; }
             for (int i = j + 1; i < nc; ++i) {
                 cv s = S[i * nc + j];
-                for (int k = 0; k < j; ++k) {
-                    cv t;
-                    cv_zero(&t);
-                    cv_add_uvc(&t, &L[i * nc + k], &L[j * nc + k]);
-                    LANES { s.re[l] -= t.re[l]; s.im[l] -= t.im[l]; }
-                }
+                for (int k = 0; k < j; ++k) cv_sub_uvc(&s, &L[i * nc + k], &L[j * nc + k]);
                 LANES { L[i * nc + j].re[l] = s.re[l] * dinv[j][l]; L[i * nc + j].im[l] = s.im[l] * dinv[j][l]; }
             }
             for (int k = j + 1; k < nc; ++k) cv_zero(&L[j * nc + k]);
