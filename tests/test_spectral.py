@@ -48,6 +48,37 @@ def test_line_shapes_stay_exact_for_a_pole_on_a_bin(offset, damping):
         assert np.max(np.abs(got - want)) < 1e-7 * want.max()
 
 
+def test_line_shapes_in_c_equal_the_numpy_ones(monkeypatch):
+    """native/kernels.c (peterfmu.fastlik.kernels) computes the closed forms of
+    spectral._kernels_numpy: 300 random sets of 5 poles (undamped and damped to 1e-2 per sample)
+    at 50 bins, near their lines or anywhere, segments of 40 000 samples (the benchmark record's).
+    Tolerance, relative to each mode's own peak: 1e-5 for the driven kernel, 1e-8 for the others.
+    Near a line the closed forms lose digits in both implementations alike (measured: driven 5.8e-6,
+    ringdown 4.6e-10; at those bins both differ from a long-double direct sum by as much)."""
+    from peterfmu import fastlik, spectral
+    L = 40000
+    if fastlik.kernels(np.ones((1, 1)), np.ones(1), L) is None:
+        pytest.skip("no C compiler: the numpy path is the only one")
+    rng = np.random.default_rng(1)
+    for trial in range(300):
+        f = rng.uniform(0, 0.5, 5)
+        mu = np.exp(2j * np.pi * f - 10 ** rng.uniform(-9, -2, 5) * rng.integers(0, 2, 5))
+        b = np.sort(rng.uniform(0, L / 2, 50)) if trial % 2 else np.round(f[:, None] * L + rng.normal(0, 3, (5, 10))).ravel()
+        c = mode_kernels(mu, b, L)
+        monkeypatch.setenv("PETERFMU_NATIVE", "0")
+        ref = mode_kernels(mu, b, L)
+        peak = mode_kernels(mu, np.round(f * L), L)  # each mode at its own line (row j: mode j)
+        monkeypatch.setenv("PETERFMU_NATIVE", "1")
+        for name, want in vars(ref).items():
+            scale = np.diag(peak.driven if name in ("driven", "driven_image", "cross") else peak.ringdown)
+            scale = np.sqrt(scale) if name.startswith("amplitude") else scale
+            tol = 1e-5 if name == "driven" else 1e-8
+            assert np.max(np.abs(getattr(c, name) - want) / scale) < tol, (trial, name)
+    # (mode_kernels took the C path: its closed forms are fastlik.kernels' arrays)
+    mu2 = np.broadcast_to(mu[None], (len(b), 5))
+    assert np.array_equal(spectral._kernels(mu2, b[:, None], L).driven, fastlik.kernels(mu2, b, L)[2])
+
+
 def test_expected_periodogram_of_a_noise_driven_oscillator_matches_monte_carlo():
     """An undamped oscillator driven by a real white force (non-circular innovations) started at
     rest: the averaged Hann periodogram of 300 realizations equals driven + image + 2 Re(kappa cross)
@@ -397,16 +428,19 @@ def test_native_likelihood_equals_the_numpy_one(record, monkeypatch, model, effe
 
 
 def test_without_a_compiler_the_likelihood_falls_back_to_numpy(monkeypatch, tmp_path):
-    """No C source (or no gcc): peterfmu.fastlik.native() is None and the likelihood runs in numpy,
-    with no error; a compile that fails the same, leaving no half-written library in the cache."""
+    """No C source (or no gcc): peterfmu.fastlik.native() and fastlik.kernels() are None and the
+    likelihood and the line shapes run in numpy, with no error; a compile that fails the same,
+    leaving no half-written library in the cache."""
     from peterfmu import fastlik
     monkeypatch.setattr(fastlik, "_LIB", {})
-    monkeypatch.setattr(fastlik, "SOURCE", tmp_path / "missing.c")
+    monkeypatch.setattr(fastlik, "SOURCES", (tmp_path / "missing.c",))
     assert fastlik.native() is None
+    assert fastlik.kernels(np.ones((1, 1)), np.ones(1), 64) is None
+    assert mode_kernels(np.exp(0.7j), np.array([3.0]), 64).ringdown.shape == (1, 1)
     bad = tmp_path / "bad.c"
     bad.write_text("this is not C")
     monkeypatch.setattr(fastlik, "_LIB", {})
-    monkeypatch.setattr(fastlik, "SOURCE", bad)
+    monkeypatch.setattr(fastlik, "SOURCES", (bad,))
     monkeypatch.setenv("PETERFMU_CACHE", str(tmp_path / "cache"))
     assert fastlik.native() is None
     assert not list((tmp_path / "cache").iterdir())  # the failed compile left nothing behind

@@ -1,10 +1,11 @@
-"""The Whittle likelihood's loop over bins in C (``native/whittle.c``), compiled with gcc on first
-use and loaded with ctypes; :mod:`peterfmu.likelihood` falls back to numpy where that fails.
+"""The Whittle likelihood's loop over bins (``native/whittle.c``) and the modes' line shapes
+(``native/kernels.c``) in C, compiled with gcc on first use and loaded with ctypes;
+:mod:`peterfmu.likelihood` and :mod:`peterfmu.spectral` fall back to numpy where that fails.
 
 Why: a line-core nuisance fit works on ~100 bins of 6 x 6 matrices, where numpy's per-call cost,
 not arithmetic, set the time (~30 ms a fit, thousands of fits per diagnosis). The library is cached
 under ``$PETERFMU_CACHE`` (default ``$XDG_CACHE_HOME/peterfmu`` or ``~/.cache/peterfmu``), keyed
-by the source's hash and gcc's flags. ``PETERFMU_NATIVE=0`` turns it off (the numpy path is the reference the
+by the sources' hash and gcc's flags. ``PETERFMU_NATIVE=0`` turns it off (the numpy path is the reference the
 tests compare it with).
 """
 from __future__ import annotations
@@ -18,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-SOURCE = Path(__file__).resolve().parent / "native" / "whittle.c"
+SOURCES = tuple(Path(__file__).resolve().parent / "native" / n for n in ("whittle.c", "kernels.c"))
 _LIB = {}
-FLAGS = ("-shared", "-fPIC", "-O3", "-std=c99", "-fno-math-errno")
+FLAGS = ("-shared", "-fPIC", "-O3", "-std=c99", "-fno-math-errno", "-fcx-limited-range")
 """gcc's flags (``-O3`` vectorizes the loops over the lanes of bins; ``-fno-math-errno`` lets it
 take the square roots of a lane block at once)."""
 
@@ -34,7 +35,7 @@ def _cache_dir() -> Path:
 
 def _compile() -> ctypes.CDLL | None:
     try:
-        tag = hashlib.sha256(SOURCE.read_bytes() + " ".join(FLAGS).encode()).hexdigest()[:16]
+        tag = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES) + " ".join(FLAGS).encode()).hexdigest()[:16]
     except OSError:  # an install without the C sources
         return None
     for d in (_cache_dir(), Path(tempfile.gettempdir()) / "peterfmu-cache"):
@@ -45,7 +46,7 @@ def _compile() -> ctypes.CDLL | None:
                 d.mkdir(parents=True, exist_ok=True)
                 fd, tmp = tempfile.mkstemp(suffix=".so", dir=d)
                 os.close(fd)
-                subprocess.run(["gcc", *FLAGS, "-o", tmp, str(SOURCE), "-lm"],
+                subprocess.run(["gcc", *FLAGS, "-o", tmp, *map(str, SOURCES), "-lm"],
                                check=True, capture_output=True, timeout=120)
                 os.replace(tmp, lib)  # atomic: parallel first uses (pytest, workers) each write their own
                 tmp = None
@@ -58,20 +59,47 @@ def _compile() -> ctypes.CDLL | None:
     return None
 
 
-def native():
-    """The C function ``pf_whittle``, or None (no gcc, or ``PETERFMU_NATIVE=0``)."""
+def _library():
+    """The compiled library, or None (no gcc, or ``PETERFMU_NATIVE=0``)."""
     if os.environ.get("PETERFMU_NATIVE", "1") == "0":
         return None
+    if "lib" not in _LIB:
+        _LIB["lib"] = _compile()
+    return _LIB["lib"]
+
+
+def native():
+    """The C function ``pf_whittle``, or None (no gcc, or ``PETERFMU_NATIVE=0``)."""
+    lib = _library()
+    if lib is None:
+        return None
     if "f" not in _LIB:
-        lib = _compile()
-        f = None
-        if lib is not None:
-            f = lib.pf_whittle
-            f.restype = ctypes.c_int
-            f.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p] + [ctypes.c_int] + [ctypes.c_void_p] * 3 \
-                + [ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_int] * 2 + [ctypes.c_void_p] * 7
+        f = lib.pf_whittle
+        f.restype = ctypes.c_int
+        f.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p] + [ctypes.c_int] + [ctypes.c_void_p] * 3 \
+            + [ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_int] * 2 + [ctypes.c_void_p] * 7
         _LIB["f"] = f
     return _LIB["f"]
+
+
+def kernels(mu, b, L: int):
+    """The eight arrays of :class:`peterfmu.spectral.Kernels` (in its field order) of the poles ``mu``
+    (nb, m) at the bins ``b`` (nb,) of segments of ``L`` samples, from ``native/kernels.c``; None
+    where the library is not available."""
+    lib = _library()
+    if lib is None:
+        return None
+    if "k" not in _LIB:
+        f = lib.pf_kernels
+        f.restype = None
+        f.argtypes = [ctypes.c_int] * 2 + [ctypes.c_void_p] * 2 + [ctypes.c_int] + [ctypes.c_void_p] * 8
+        _LIB["k"] = f
+    mu = np.ascontiguousarray(mu, complex)
+    b = np.ascontiguousarray(b, float)
+    nb, m = mu.shape
+    out = [np.empty((nb, m)) for _ in range(4)] + [np.empty((nb, m), complex) for _ in range(4)]
+    _LIB["k"](nb, m, mu.ctypes.data, b.ctypes.data, int(L), *(a.ctypes.data for a in out))
+    return out
 
 
 class Arrays:

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import fastlik
+
 HANN_C = np.array([-0.25, 0.5, -0.25])
 """Periodic Hann window as three exponentials: w_j = sum_k c_k exp(2 pi i k j / L), k = -1, 0, 1."""
 HANN_K = np.array([-1.0, 0.0, 1.0])
@@ -257,7 +259,15 @@ def mode_kernels(mu, bins, L: int) -> Kernels:
 
 
 def _kernels(mu, b, L: int) -> Kernels:
-    """:func:`mode_kernels` in closed form for poles ``mu`` of shape (nb, m) at bins ``b`` (nb, 1)."""
+    """:func:`mode_kernels` in closed form for poles ``mu`` of shape (nb, m) at bins ``b`` (nb, 1):
+    in C (``native/kernels.c``, through :func:`peterfmu.fastlik.kernels`) where it compiles, else
+    :func:`_kernels_numpy`."""
+    out = fastlik.kernels(mu, np.ravel(b), L)
+    return _kernels_numpy(mu, b, L) if out is None else Kernels(*out)
+
+
+def _kernels_numpy(mu, b, L: int) -> Kernels:
+    """:func:`_kernels` in numpy (the reference the C code is tested against)."""
     rot = np.exp(-2j * np.pi * b / L)
     rot_last = np.exp(-2j * np.pi * b * ((L - 1) / L))  # = exp(2 pi i b / L) for integer bins
     z1, z2 = mu * rot, mu.conj() * rot
