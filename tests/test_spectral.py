@@ -427,6 +427,20 @@ def test_native_likelihood_equals_the_numpy_one(record, monkeypatch, model, effe
         assert np.allclose(F2, np.where(np.outer(rows, rows), F1, 0.0), rtol=1e-12, atol=0)
 
 
+@pytest.mark.parametrize("model, effect, params", [
+    ("single", (), {}), ("single", ("swing_anisotropy",), {"aniso_eps": 0.05, "aniso_alpha": -0.2}),
+    ("single", ("damping",), {"loss_swing": 0.003, "loss_bounce": 0.01}), ("double", (), {})])
+def test_mode_frequencies_from_the_eigenvalues_alone_are_the_modal_ones(record, model, effect, params):
+    """likelihood.mode_frequencies (the searches' line placement) gives modal()'s freqs_hz: the same
+    LAPACK eigenvalues with and without eigenvectors on these models (tolerance 1e-12 relative)."""
+    from peterfmu.effects import resolve
+    from peterfmu.likelihood import mode_frequencies
+    s = cross_spectra(record.outputs, 25.0, OUTPUTS)
+    lin = assemble(model, _values(model, effect, params), resolve(effect))
+    want = modal(lin, s, list(range(6))).freqs_hz
+    assert np.allclose(mode_frequencies(lin, s), want, rtol=1e-12, atol=0)
+
+
 def test_without_a_compiler_the_likelihood_falls_back_to_numpy(monkeypatch, tmp_path):
     """No C source (or no gcc): peterfmu.fastlik.native() and fastlik.kernels() are None and the
     likelihood and the line shapes run in numpy, with no error; a compile that fails the same,

@@ -20,7 +20,7 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
 from .effects import CATALOGUE, resolve
-from .likelihood import Whittle, active_bins, deviance, expected_deviance, modal
+from .likelihood import Whittle, active_bins, deviance, expected_deviance, modal, mode_frequencies
 from .lines import find_lines, local_continuum, peak_shape
 from .model import OUTPUTS, assemble
 from .parameters import ParameterError, Values, table
@@ -260,7 +260,7 @@ class Problem:
     def line_mismatch(self, effects, params) -> float:
         """Cheap pre-score: squared distance [bins, capped at 3] of each data line to the nearest mode."""
         try:
-            f = self.modal(effects, params).freqs_hz
+            f = mode_frequencies(self.linear(effects, params), self.spectra)
         except (ParameterError, np.linalg.LinAlgError):
             return np.inf
         d = np.array([np.min(np.abs(f - ln.frequency_hz)) / self.spectra.df for ln in self.lines] or [0.0])

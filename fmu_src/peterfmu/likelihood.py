@@ -109,6 +109,13 @@ def modal(lin, spectra: Spectra, channel_index) -> Modal:
     return Modal(apparent_hz(f, spectra.fs), mu, c, kappa, f)
 
 
+def mode_frequencies(lin, spectra: Spectra) -> np.ndarray:
+    """``modal(lin, spectra, ...).freqs_hz`` from the eigenvalues alone (no eigenvectors, readouts
+    or innovations: a search that only places the lines needs no more, at a third of the cost)."""
+    lam = np.linalg.eigvals(lin.state_space()[0])
+    return apparent_hz(np.sort(lam.imag[lam.imag > 0]) / (2 * np.pi), spectra.fs)
+
+
 def _integral(a, T):
     """int_0^T exp(a u) du for complex a (T where a T vanishes)."""
     a = np.asarray(a, complex)
