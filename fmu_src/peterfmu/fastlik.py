@@ -102,6 +102,30 @@ def kernels(mu, b, L: int):
     return out
 
 
+def coefficients(nm: int, nc: int, members, x, kappa, wp: float, order=None):
+    """The values' coefficients of M's entries (complex, 8 nm + nc + 16 npair) for the nuisance
+    vector ``x`` (:meth:`peterfmu.likelihood.NuisanceFit.vector`) of a model with ``nm`` modes
+    (``kappa``), ``nc`` channels and the paired modes ``members`` (intc); with ``order`` (intc) also
+    those of dM/dx_k's, ordered (``native/whittle.c``, ``pf_coefficients``). The library must be
+    loaded (:func:`native`)."""
+    if "c" not in _LIB:
+        f = _LIB["lib"].pf_coefficients
+        f.restype = ctypes.c_int
+        f.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p] * 2 + [ctypes.c_double] + [ctypes.c_void_p] * 4
+        _LIB["c"] = f
+    npair = len(members) // 2
+    x = np.ascontiguousarray(x, float)
+    kappa = np.ascontiguousarray(kappa, complex)
+    mcoef = np.empty(8 * nm + nc + 16 * npair, complex)
+    dcoef = None if order is None else np.empty(len(order), complex)
+    status = _LIB["c"](nm, nc, npair, x.ctypes.data, kappa.ctypes.data, wp, members.ctypes.data,
+                       None if order is None else order.ctypes.data, mcoef.ctypes.data,
+                       None if dcoef is None else dcoef.ctypes.data)
+    if status != 0:
+        raise np.linalg.LinAlgError("too many channels or modes for the native likelihood")
+    return mcoef, dcoef
+
+
 class Arrays:
     """Arrays handed to C over and over (a model's basis and entry indices, a record's Welch
     matrices), converted and their addresses taken once."""

@@ -390,57 +390,22 @@ class Whittle:
     def _entries(self, m: Modal, ker, nf: NuisanceFit, derivative=False):
         """S_b = V M_b V^H for the native likelihood (:mod:`peterfmu.fastlik`), term by term as in
         :meth:`expected`: each nonzero entry of M_b is a coefficient (from the nuisance) times a
-        column of the kernel table (the line shapes, kept with the kernels). Returns the basis V =
+        column of the kernel table (the line shapes, kept with the kernels). M: ringdown p and
+        driven s2 on c c^H and conj(c) c^T, the driven and carried-in cross terms on c c^T and their
+        conjugates on conj(c) c^H, the sensor noise, and each pair's p u u^H (u its latent vectors,
+        a D_i c_i + b D_j c_j, and their mirror; :data:`_PAIR_ENTRIES`). Returns the basis V =
         (c_1..c_m, conj(c_1)..conj(c_m), the channels' unit vectors) with the entries' rows, columns
         and table columns (``fastlik.Arrays``, kept with the model), the table, and the entries'
-        coefficients; with ``derivative`` also those of dM_b / dx_k's entries, in the order of
-        :func:`_entry_index` (sorted by parameter k, as in :meth:`derivatives`)."""
-        nm, nc = len(m.poles), m.vectors.shape[0]
-        lo, hi = self.pairs(m)
-        npair = lo.size
+        coefficients (computed in C: ``pf_coefficients`` of ``native/whittle.c``); with
+        ``derivative`` also those of dM_b / dx_k's entries, in the order of :func:`_entry_index`
+        (sorted by parameter k, as in :meth:`derivatives`)."""
         basis, idx = self._entry_layout(m)
         if not hasattr(ker, "table"):  # (kept with the kernels: the same for every nuisance)
+            lo, hi = self.pairs(m)
             ker.table = fastlik.Arrays(kt=(_kernel_table(ker, lo, hi), complex))
-        p, s2 = np.exp(nf.log_p), np.exp(nf.log_s2)
-        solo = np.ones(nm)
-        solo[idx.members] = 0.0
-        r, dr_du, dr_dv = _coherent(p, nf.phase, derivative)
-        ps = p * solo
-        ks2 = m.kappa * s2
-        noise = np.exp(nf.log_noise) * self.wp
-        # M: ringdown p and driven s2 on c c^H and conj(c) c^T, the driven and carried-in cross terms
-        # on c c^T and their conjugates on conj(c) c^H, the sensor noise, the pairs' latent vectors
-        parts = [ps, ps, s2, s2, ks2, r, np.conj(ks2), np.conj(r), noise]
-        if npair:
-            chi, psi = nf.pair
-            c_, s_, e = np.cos(chi), np.sin(chi), np.exp(1j * psi)
-            pc = p[idx.members]
-            X, Y = _PAIR_ENTRIES
-
-            def latent(coef):
-                """Column 2 k + col of pair k's latent vectors, a D_i c_i + b D_j c_j, and of their
-                mirror, conj(a) D'_i conj(c_i) + conj(b) D'_j conj(c_j): (a, b, conj a, conj b)."""
-                a, b = coef[0].T.ravel(), coef[1].T.ravel()
-                return np.array([a, b, np.conj(a), np.conj(b)])
-
-            def rank_one(u, du=None):  # pc u u^H, or its derivative pc (du u^H + u du^H), entry by entry
-                z = u[X] * np.conj(u[Y]) if du is None else du[X] * np.conj(u[Y]) + u[X] * np.conj(du[Y])
-                return (pc * z).ravel()
-
-            U = latent(np.array([[c_, -s_ / e], [e * s_, c_]]))
-            pair = rank_one(U)
-            parts.append(pair)
-        mcoef = np.concatenate(parts).astype(complex)
-        if not derivative:
-            return basis, ker.table, mcoef
-        parts = [ps, ps, r, np.conj(r), s2, s2, ks2, np.conj(ks2), noise,   # log p, log s2, log noise
-                 dr_du, np.conj(dr_du), dr_dv, np.conj(dr_dv)]               # u, v
-        if npair:
-            parts.append(pair)                                               # the members' log p
-            for coef in (np.array([[-s_, -c_ / e], [e * c_, -s_]]),           # chi
-                         np.array([[0 * c_, 1j * s_ / e], [1j * e * s_, 0 * c_]])):  # psi
-                parts.append(rank_one(U, latent(coef)))
-        return basis, ker.table, mcoef, np.concatenate(parts).astype(complex)[idx.order]
+        mcoef, dcoef = fastlik.coefficients(len(m.poles), m.vectors.shape[0], basis.members, nf.vector(), m.kappa,
+                                            self.wp, basis.order if derivative else None)
+        return (basis, ker.table, mcoef) + ((dcoef,) if derivative else ())
 
     def _entry_layout(self, m: Modal):
         """The basis and :class:`_EntryIndex` of :meth:`_entries` for ``m`` (kept with the model)."""
@@ -451,7 +416,8 @@ class Whittle:
             idx = _entry_index(len(m.poles), nc, lo, hi)
             c = m.vectors
             basis = fastlik.Arrays(V=(np.hstack([c, c.conj(), np.eye(nc)]), complex), mr=(idx.mr, np.intc),
-                                   mc=(idx.mc, np.intc), mk=(idx.mk, np.intc))
+                                   mc=(idx.mc, np.intc), mk=(idx.mk, np.intc), members=(idx.members, np.intc),
+                                   order=(idx.order, np.intc))
             m.cache[key] = (basis, idx)
         return m.cache[key]
 

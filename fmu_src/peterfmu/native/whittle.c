@@ -19,6 +19,7 @@
  */
 #include <math.h>
 #include <string.h>
+#include <complex.h>
 
 #define NCMAX 16
 #define NVMAX 64
@@ -210,5 +211,89 @@ int pf_whittle(int nb, int nc, int nv, const double *V, int nent, const int *mr,
             }
         }
     }
+    return 0;
+}
+
+/* The coefficients of M's entries (and of dM/dx_k's) from the nuisance, in the order of
+ * peterfmu.likelihood._entry_index (the Python docstrings of Whittle._entries and _PAIR_ENTRIES
+ * give the layout). x = NuisanceFit.vector(): log p (nm), log s2 (nm), log noise (nc), the phases
+ * u (nm) and v (nm), the pairs' chi (npair) and psi (npair); kappa (nm, complex), wp: the
+ * window power; members: the paired modes (i, j of each pair in turn). M's entries (8 nm + nc +
+ * 16 npair): ringdown p on c c^H and conj(c) c^T (unpaired modes; a pair's carried-in power enters
+ * through its latent vectors), driven s2 likewise, kappa s2 and r on c c^T, their conjugates on
+ * conj(c) c^H, the sensor noise, each pair's p u u^H entries. With order != NULL also dM/dx_k's
+ * (12 nm + nc + 48 npair before ordering: d/dlog p, d/dlog s2, d/dlog noise, d/du, d/dv, then the
+ * members' d/dlog p, d/dchi, d/dpsi of the pair entries), written as dcoef[j] = d[order[j]]. */
+static void coherent(double p, double u, double v, double complex *r, double complex *du, double complex *dv)
+{
+    /* r = p (u + i v) / sqrt(1 + u^2 + v^2) and its derivatives */
+    const double s = sqrt(1.0 + u * u + v * v), s3 = s * s * s;
+    *r = p * (u + I * v) / s;
+    *du = p * ((1.0 + v * v) - I * u * v) / s3;
+    *dv = p * (-u * v + I * (1.0 + u * u)) / s3;
+}
+
+static void put(double *out, int k, double complex z) { out[2 * k] = creal(z); out[2 * k + 1] = cimag(z); }
+
+int pf_coefficients(int nm, int nc, int npair, const double *x, const double *kappa, double wp,
+                    const int *members, const int *order, double *mcoef, double *dcoef)
+{
+    static const int X[8] = {0, 0, 1, 1, 2, 2, 3, 3}, Y[8] = {0, 1, 0, 1, 2, 3, 2, 3};  /* _PAIR_ENTRIES */
+    if (nm > NVMAX || nc > NCMAX || 2 * npair > nm) return -1;
+    const double *lp = x, *ls = x + nm, *ln = x + 2 * nm, *pu = x + 2 * nm + nc, *pv = pu + nm;
+    const double *chi = pv + nm, *psi = chi + npair;
+    double p[NVMAX], solo[NVMAX];
+    for (int m = 0; m < nm; ++m) { p[m] = exp(lp[m]); solo[m] = 1.0; }
+    for (int k = 0; k < 2 * npair; ++k) solo[members[k]] = 0.0;
+    const int nd = 12 * nm + nc + 48 * npair;
+    double d[2 * (12 * NVMAX + NCMAX + 48 * NVMAX)];
+    for (int m = 0; m < nm; ++m) {
+        const double ps = p[m] * solo[m], s2 = exp(ls[m]);
+        const double complex ks2 = (kappa[2 * m] + I * kappa[2 * m + 1]) * s2;
+        double complex r, du, dv;
+        coherent(p[m], pu[m], pv[m], &r, &du, &dv);
+        put(mcoef, m, ps); put(mcoef, nm + m, ps); put(mcoef, 2 * nm + m, s2); put(mcoef, 3 * nm + m, s2);
+        put(mcoef, 4 * nm + m, ks2); put(mcoef, 5 * nm + m, r); put(mcoef, 6 * nm + m, conj(ks2));
+        put(mcoef, 7 * nm + m, conj(r));
+        put(d, m, ps); put(d, nm + m, ps); put(d, 2 * nm + m, r); put(d, 3 * nm + m, conj(r));
+        put(d, 4 * nm + m, s2); put(d, 5 * nm + m, s2); put(d, 6 * nm + m, ks2); put(d, 7 * nm + m, conj(ks2));
+        const int o = 8 * nm + nc;
+        put(d, o + m, du); put(d, o + nm + m, conj(du)); put(d, o + 2 * nm + m, dv); put(d, o + 3 * nm + m, conj(dv));
+    }
+    for (int i = 0; i < nc; ++i) {
+        const double noise = exp(ln[i]) * wp;
+        put(mcoef, 8 * nm + i, noise);
+        put(d, 8 * nm + i, noise);
+    }
+    /* pair k's latent vectors: column 2k + col is coef[0][col] D_i c_i + coef[1][col] D_j c_j and its
+     * mirror (conj coef); u = (a, b, conj a, conj b) over the 2 npair columns, p u[X] conj(u[Y]) */
+    const int w = 2 * npair, m0 = 8 * nm + nc, d0 = 12 * nm + nc;
+    for (int k = 0; k < npair; ++k) {
+        const double c = cos(chi[k]), s = sin(chi[k]);
+        const double complex e = cexp(I * psi[k]);
+        /* coef[row][col]: row 0 mode i, row 1 mode j; col 0 latent a (power p_i), 1 latent b (p_j) */
+        const double complex cf[3][2][2] = {{{c, -s / e}, {e * s, c}},                 /* the pair angles */
+                                            {{-s, -c / e}, {e * c, -s}},                /* d/dchi */
+                                            {{0.0, I * s / e}, {I * e * s, 0.0}}};      /* d/dpsi */
+        for (int col = 0; col < 2; ++col) {
+            const int n = 2 * k + col;
+            const double pc = p[members[n]];
+            double complex u[3][4];
+            for (int t = 0; t < 3; ++t) {
+                u[t][0] = cf[t][0][col]; u[t][1] = cf[t][1][col];
+                u[t][2] = conj(cf[t][0][col]); u[t][3] = conj(cf[t][1][col]);
+            }
+            for (int t = 0; t < 8; ++t) {
+                const double complex z = pc * (u[0][X[t]] * conj(u[0][Y[t]]));
+                put(mcoef, m0 + t * w + n, z);
+                put(d, d0 + t * w + n, z);  /* the member's d/dlog p */
+                for (int a = 1; a < 3; ++a)
+                    put(d, d0 + (8 * a + t) * w + n,
+                        pc * (u[a][X[t]] * conj(u[0][Y[t]]) + u[0][X[t]] * conj(u[a][Y[t]])));
+            }
+        }
+    }
+    if (order != NULL)
+        for (int j = 0; j < nd; ++j) { dcoef[2 * j] = d[2 * order[j]]; dcoef[2 * j + 1] = d[2 * order[j] + 1]; }
     return 0;
 }
