@@ -557,8 +557,13 @@ class Problem:
         for _ in range(2):  # a restart drops a curvature model built far from the optimum
             before = best["fit"].loglike
             u = np.array([(best["fit"].parameters[n] - a) / sc for n, a, sc in zip(names, x0, scale)])
-            minimize(fg, u, jac=True, method="L-BFGS-B", bounds=ub,
-                     options=dict(maxiter=80, ftol=1e-3 / max(abs(before), 1.0), gtol=GTOL))
+            # L-BFGS-B's first step is the gradient itself (its curvature model starts at the identity):
+            # where the likelihood is sharp (1e6 per unit) that step left the bounds, or the models with
+            # an equilibrium, and the line search gave up at once (a fit 22 sigma off the optimum).
+            # Divided by its largest component the gradient moves at most one unit at first.
+            c = max(float(np.max(np.abs(fg(u)[1]))), 1.0)
+            minimize(lambda w: tuple(t / c for t in fg(w)), u, jac=True, method="L-BFGS-B", bounds=ub,
+                     options=dict(maxiter=80, ftol=1e-3 / max(abs(before), 1.0), gtol=GTOL / c))
             if best["fit"].loglike < before + 0.01:
                 break
         return best["fit"]
