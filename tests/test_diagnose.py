@@ -265,3 +265,37 @@ def test_a_stiffer_torsion_fibre_is_named_kappa_t_and_fitted_right():
     res = fit(m, params=["kappa_t"])
     assert abs(res.values["kappa_t"] - 7.5e-9) < 4 * res.errors["kappa_t"], (res.values, res.errors)
     assert res.errors["kappa_t"] < 0.05 * 7.5e-9, res.errors
+
+
+def test_the_polish_reaches_a_sharp_optimum_beside_models_without_an_equilibrium(monkeypatch):
+    """Problem.polish on the bundled story (swing_anisotropy + lever_coupling, the consistent path's
+    second step): the full likelihood is sharp in the lever coupling (1e6 per search unit), and a
+    start 4e-4 rad/m off in lever_kx costs 256 in log-likelihood (22 sigma). L-BFGS-B's first step
+    is the gradient itself, 1e3 units here; where that step lands on a model without an equilibrium
+    (as there, from the search's nuisance) the line search gave up at once and the polish returned
+    its start (a round-off-level change of the kernels made the story end at error 0.977 instead of
+    0.959). Here every model more than 10 rad/m (10 search units) from the start has no equilibrium. ``opt`` is the
+    diagnosis' fit of that step (2026-12-18). Tolerance: the polish ends within 0.1 of the optimum's
+    log-likelihood, lever_kx within 1e-5 rad/m of it (sigma ~2e-5)."""
+    from peterfmu.compare import Fit, Problem
+    from peterfmu.measurement import read_hdf5
+    from peterfmu.parameters import ParameterError
+    from peterfmu.story import DATA
+    pb = Problem(read_hdf5(DATA), "single", None)
+    effects = ("swing_anisotropy", "lever_coupling")
+    opt = dict(aniso_eps=0.05219871307543314, aniso_alpha=-0.22933549200444361, lever_kx=11.727960699195807,
+               lever_ky=-2.2372398716854534)
+    ll_opt = pb.profile(effects, opt)[0]
+    off = dict(opt, lever_kx=11.727552299058413, lever_ky=-2.237088156671493)
+    ll_off, nf = pb.profile(effects, off)
+    assert ll_off < ll_opt - 200.0
+    profile = pb.profile
+
+    def near_only(effects, params=None, **kw):
+        if abs(params["lever_kx"] - off["lever_kx"]) > 10 or abs(params["lever_ky"] - off["lever_ky"]) > 10:
+            raise ParameterError("no static equilibrium found near the untilted pendulum")
+        return profile(effects, params, **kw)
+    monkeypatch.setattr(pb, "profile", near_only)
+    fit = pb.polish(Fit(effects, off, ll_off, nf, 4), tuple(opt))
+    assert fit.loglike > ll_opt - 0.1
+    assert abs(fit.parameters["lever_kx"] - opt["lever_kx"]) < 1e-5
