@@ -299,3 +299,27 @@ def test_the_polish_reaches_a_sharp_optimum_beside_models_without_an_equilibrium
     fit = pb.polish(Fit(effects, off, ll_off, nf, 4), tuple(opt))
     assert fit.loglike > ll_opt - 0.1
     assert abs(fit.parameters["lever_kx"] - opt["lever_kx"]) < 1e-5
+
+
+def test_a_polish_that_raises_the_error_is_not_kept():
+    """The likelihood takes the bins away from every line as sensor noise alone, the error sees all
+    bins. Under eq. (1), on the bundled story, misalignment at 36.3 / -6.9 mrad with its swing modes
+    driven into a broadband floor in x and y scores 57 000 higher on the likelihood's bins than the
+    line-core search's 36.0 / -8.4 mrad, but 20 000 lower on all bins (error 5.90 against 4.96): the
+    polish, which found it, must keep its start. Points from the diagnosis of 2026-12-18; tolerance:
+    the polished error within 1e-3 (relative) of the start's."""
+    from peterfmu.compare import Problem
+    from peterfmu.likelihood import Whittle
+    from peterfmu.measurement import read_hdf5
+    from peterfmu.story import DATA
+    pb = Problem(read_hdf5(DATA), "single", {"paper_eq1": True})
+    effects, search, other = ("misalignment",), dict(theta0=0.036019, eta0=-0.0084033), dict(theta0=0.036336, eta0=-0.0069274)
+    everywhere = Whittle(pb.spectra, np.ones(len(pb.spectra.freqs), bool))
+    (ll1, nf1), (ll2, nf2) = pb.profile(effects, search), pb.profile(effects, other)
+    assert ll2 > ll1 + 5e4  # the likelihood's bins prefer the other point...
+    md1, md2 = pb.modal(effects, search), pb.modal(effects, other)
+    assert everywhere.loglike(md2, everywhere.kernels(md2), nf2) < everywhere.loglike(md1, everywhere.kernels(md1), nf1) - 1e4
+    start = pb.fit(effects, ("theta0", "eta0"))  # ...all bins the search's, where it ends
+    assert abs(start.parameters["eta0"] - search["eta0"]) < 1e-5
+    fit = pb.polish(start, ("theta0", "eta0"))
+    assert pb.evaluate(fit).error <= pb.evaluate(start).error * (1 + 1e-3)

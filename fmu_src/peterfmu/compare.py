@@ -204,6 +204,8 @@ class Problem:
         self._start = nf
         self.noise = nf.log_noise
         self._core_profiles = {}  # (effects, parameters) -> cold line-core nuisance fit (see profile)
+        self.logdet_p = np.linalg.slogdet(self.spectra.P)[1]  # (every comparison's deviance needs it)
+        self._evaluated = []  # (fit, comparison) of the last evaluations
 
     # -- models -------------------------------------------------------------------------------
     def values(self, effects, params=None) -> Values:
@@ -529,7 +531,8 @@ class Problem:
         likelihood also sees the skirts and the noise floor, and can be far sharper: a sensor
         rotation about z that turns a doublet's axes costs 150 on the cores and 6e4 here).
         L-BFGS-B with envelope gradients (:meth:`envelope_gradient`), each profile warm-started from
-        the best nuisance so far. Never worse than ``fit``."""
+        the best nuisance so far. Never worse than ``fit``: in the likelihood, nor in the error (see
+        the end)."""
         names = tuple(names)
         if not names:
             return fit
@@ -566,7 +569,15 @@ class Problem:
                      options=dict(maxiter=80, ftol=1e-3 / max(abs(before), 1.0), gtol=GTOL / c))
             if best["fit"].loglike < before + 0.01:
                 break
-        return best["fit"]
+        polished = best["fit"]
+        # the likelihood takes the bins away from every line as sensor noise alone; a polish can gain
+        # there by moving power into them (under eq. (1) the story's misalignment went from 36.0 /
+        # -8.4 to 36.3 / -6.9 mrad, +57 000 on the likelihood's bins, with the swing modes driven
+        # into a broadband floor 100 times the record's in x and y: 20 000 lower on all bins, error
+        # 4.96 -> 5.90). The error sees every bin: a polish that raises it is not kept.
+        if polished is not fit and self.evaluate(polished).error > self.evaluate(fit).error * (1 + 1e-3):
+            return fit
+        return polished
 
     # -- scoring ------------------------------------------------------------------------------
     def compare(self, effects=()) -> "Comparison":
@@ -575,8 +586,14 @@ class Problem:
         return self.evaluate(self.fit(effects, tuple(n for e in resolve(effects) for n in e.fit_names())))
 
     def evaluate(self, fit: Fit) -> "Comparison":
-        """Error, its breakdown, and the lines of the data against the modes of the fitted model."""
-        return _comparison(self, fit)
+        """Error, its breakdown, and the lines of the data against the modes of the fitted model
+        (the last two kept: the polish and the diagnosis ask for the same fit in turn)."""
+        for f, cmp in self._evaluated:
+            if f is fit:
+                return cmp
+        cmp = _comparison(self, fit)
+        self._evaluated = [(fit, cmp)] + self._evaluated[:1]
+        return cmp
 
 
 GTOL = 1e-10
@@ -762,7 +779,7 @@ def _comparison(problem: Problem, fit: Fit) -> Comparison:
     s = problem.spectra
     S, md = model_spectra(problem, fit)
     nc = len(problem.channels)
-    d = deviance(S, s.P, s.nu)
+    d = deviance(S, s.P, s.nu, problem.logdet_p)
     error = float(np.mean(d) / expected_deviance(s.nu, nc))
     diag_d = np.einsum("bii->bi", s.P).real
     diag_m = np.einsum("bii->bi", S).real

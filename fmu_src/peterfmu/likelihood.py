@@ -847,14 +847,16 @@ def expected_deviance(nu: float, nc: int) -> float:
     return 2.0 * nu * (nc * np.log(nu) - sum(digamma(nu - i) for i in range(nc)))
 
 
-def deviance(S, P, nu: float):
-    """Per-bin deviance 2 nu (tr(S^-1 P) - log det(S^-1 P) - nc) of Welch matrices P against S."""
+def deviance(S, P, nu: float, logdet_p=None):
+    """Per-bin deviance 2 nu (tr(S^-1 P) - log det(S^-1 P) - nc) of Welch matrices P against S
+    (``logdet_p``: log det P per bin, if known: the record's Welch matrices are scored again and
+    again)."""
     nc = S.shape[-1]
     X = np.linalg.solve(S, P)
     tr = np.einsum("bii->b", X).real
     # log det(S^-1 P) = log det P - log det S: an LU of the product itself can hit an exact zero
     # pivot when S spans ten decades (a line on a bin: the error came out infinite)
-    logdet = np.linalg.slogdet(P)[1] - np.linalg.slogdet(S)[1]
+    logdet = (np.linalg.slogdet(P)[1] if logdet_p is None else logdet_p) - np.linalg.slogdet(S)[1]
     return 2.0 * nu * (tr - logdet - nc)
 
 
