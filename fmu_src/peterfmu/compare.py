@@ -436,7 +436,10 @@ class Problem:
         if best is None:
             raise ParameterError(f"no valid model near the defaults of {', '.join(names)}")
         params = {**fixed, **best[1]}
-        ll, nf = self.profile(effects, params, start=best[2])
+        # the full fit from the end point's own line-core fit (cached), as any profile without a
+        # start: it does not retry with floor modes raised (best's nuisance is that fit, or for
+        # Brent's last evaluation a neighbour's, and the retry doubled the cost of every end point)
+        ll, nf = self.profile(effects, params)
         return Fit(effects, params, ll, nf, len(names))
 
     def envelope_gradient(self, effects, params, names, nf, h, ll0, whittle=None):
