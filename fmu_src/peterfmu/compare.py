@@ -528,14 +528,14 @@ class Problem:
         f(u)  # leave the warm start at the chosen point
         return u, fun
 
-    def polish(self, fit: Fit, names) -> Fit:
+    def polish(self, fit: Fit, names, error=None) -> Fit:
         """``fit`` with the parameters ``names`` refined on the full likelihood, warm-started from
         its nuisance (the searches run on the line cores with cold nuisance starts; the full
         likelihood also sees the skirts and the noise floor, and can be far sharper: a sensor
         rotation about z that turns a doublet's axes costs 150 on the cores and 6e4 here).
         L-BFGS-B with envelope gradients (:meth:`envelope_gradient`), each profile warm-started from
         the best nuisance so far. Never worse than ``fit``: in the likelihood, nor in the error (see
-        the end)."""
+        the end; ``error``: ``fit``'s, if known)."""
         names = tuple(names)
         if not names:
             return fit
@@ -578,7 +578,8 @@ class Problem:
         # -8.4 to 36.3 / -6.9 mrad, +57 000 on the likelihood's bins, with the swing modes driven
         # into a broadband floor 100 times the record's in x and y: 20 000 lower on all bins, error
         # 4.96 -> 5.90). The error sees every bin: a polish that raises it is not kept.
-        if polished is not fit and self.evaluate(polished).error > self.evaluate(fit).error * (1 + 1e-3):
+        if polished is not fit and self.evaluate(polished).error > (
+                self.evaluate(fit).error if error is None or not np.isfinite(error) else error) * (1 + 1e-3):
             return fit
         return polished
 

@@ -268,7 +268,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
                 trials.append((c, fit, err))
         # the best is the one with the lowest error (the documented score, over every bin); its
         # likelihood ratio must then pay for its parameters
-        c, fit, _ = prefer(sorted(trials, key=lambda t: (t[2], -t[1].loglike)))[0]
+        c, fit, fit_error = prefer(sorted(trials, key=lambda t: (t[2], -t[1].loglike)))[0]
         # the nuisance problem has local optima: before a likelihood ratio, give the reference model
         # the winner's nuisance as a start too (otherwise an effect at its defaults could "win")
         ll, nf = pb.profile(current.effects, current.parameters, start=fit.nuisance)
@@ -283,7 +283,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
             break
         # polish all selected parameters together on the full likelihood: the next step's likelihood
         # ratio must not be paid by an effect making up for this one's search error
-        fit = pb.polish(fit, tuple(dict.fromkeys(n for cc in chosen + [c] for n in cc.fit)))
+        fit = pb.polish(fit, tuple(dict.fromkeys(n for cc in chosen + [c] for n in cc.fit)), error=fit_error)
         cmp = pb.evaluate(fit)
         chosen.append(c)
         note = ""
