@@ -115,9 +115,9 @@ class LinearModel:
             Shapes (2n, 2n), (2n, 6), (6, 2n), (6, 6).
         """
         n = len(self.coordinates)
-        minv_k = np.linalg.solve(self.M, self.K)
-        minv_c = np.linalg.solve(self.M, self.C)
-        minv_b = np.linalg.solve(self.M, self.B)
+        # one LU of M for K, C and B together (column by column the same solve)
+        minv_k, minv_c, minv_b = np.split(np.linalg.solve(self.M, np.hstack([self.K, self.C, self.B])), [n, 2 * n],
+                                          axis=1)
         A = np.zeros((2 * n, 2 * n))  # [[0, I], [-M^-1 K, -M^-1 C]] (np.block took 0.2 ms of a search point's 1.7)
         A[:n, n:] = np.eye(n)
         A[n:, :n] = -minv_k
