@@ -534,8 +534,8 @@ class Problem:
         likelihood also sees the skirts and the noise floor, and can be far sharper: a sensor
         rotation about z that turns a doublet's axes costs 150 on the cores and 6e4 here).
         L-BFGS-B with envelope gradients (:meth:`envelope_gradient`), each profile warm-started from
-        the best nuisance so far. Never worse than ``fit``: in the likelihood, nor in the error (see
-        the end; ``error``: ``fit``'s, if known)."""
+        the best nuisance so far. Never worse than ``fit``, neither in the likelihood nor in the
+        error (see the end; ``error``: ``fit``'s, if known)."""
         names = tuple(names)
         if not names:
             return fit

@@ -23,7 +23,9 @@ SOURCES = tuple(Path(__file__).resolve().parent / "native" / n for n in ("whittl
 _LIB = {}
 FLAGS = ("-shared", "-fPIC", "-O3", "-std=c99", "-fno-math-errno", "-fcx-limited-range")
 """gcc's flags (``-O3`` vectorizes the loops over the lanes of bins; ``-fno-math-errno`` lets it
-take the square roots of a lane block at once)."""
+take the square roots of a lane block at once; ``-fcx-limited-range``: kernels.c's complex products
+and quotients by the textbook formulas, without C99's rescue of infinities and NaN, a call each;
+its values stay far from overflow)."""
 
 
 def _cache_dir() -> Path:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .fastlik import SOURCES as LIKELIHOOD_SOURCES
 from .parameters import Param, Values, table
 
 SOURCES = Path(__file__).resolve().parent / "native"
@@ -70,9 +71,8 @@ def write_sources(dest: Path, model: str, effects=()) -> list[Path]:
     """Copy the C sources and write the generated headers for ``model`` into ``dest``."""
     dest.mkdir(parents=True, exist_ok=True)
     files = []
-    from .fastlik import SOURCES as likelihood_sources
     for f in sorted(SOURCES.glob("*.[ch]")):
-        if f.name in {p.name for p in likelihood_sources}:  # (the diagnosis' C, not the FMUs')
+        if f.name in {p.name for p in LIKELIHOOD_SOURCES}:  # (the diagnosis' C, not the FMUs')
             continue
         (dest / f.name).write_bytes(f.read_bytes())
         files.append(dest / f.name)
