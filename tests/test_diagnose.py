@@ -274,9 +274,9 @@ def test_the_polish_reaches_a_sharp_optimum_beside_models_without_an_equilibrium
     is the gradient itself, 1e3 units here; where that step lands on a model without an equilibrium
     (as there, from the search's nuisance) the line search gave up at once and the polish returned
     its start (a round-off-level change of the kernels made the story end at error 0.977 instead of
-    0.959). Here every model more than 10 rad/m (10 search units) from the start has no equilibrium. ``opt`` is the
-    diagnosis' fit of that step (2026-12-18). Tolerance: the polish ends within 0.1 of the optimum's
-    log-likelihood, lever_kx within 1e-5 rad/m of it (sigma ~2e-5)."""
+    0.959). Here every model more than 10 rad/m (10 search units) from the start has no
+    equilibrium. ``opt`` is the diagnosis' fit of that step (2026-12-18). Tolerance: the polish ends
+    within 0.1 of the optimum's log-likelihood, lever_kx within 1e-5 rad/m of it (sigma ~2e-5)."""
     from peterfmu.compare import Fit, Problem
     from peterfmu.measurement import read_hdf5
     from peterfmu.parameters import ParameterError

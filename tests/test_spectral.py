@@ -385,10 +385,14 @@ def test_fisher_information_is_the_trace_of_the_derivatives_through_the_inverse(
     assert np.allclose(F, direct, rtol=0, atol=1e-9 * np.max(np.abs(direct)))
 
 
-@pytest.mark.parametrize("model, effect, params", [
-    ("single", (), {}), ("single", ("swing_anisotropy",), {"aniso_eps": 0.05, "aniso_alpha": -0.2}),
-    ("single", ("swing_anisotropy",), {"aniso_eps": 0.001, "aniso_alpha": 0.3}),
-    ("single", ("damping",), {"loss_swing": 0.003, "loss_bounce": 0.01}), ("double", (), {})])
+MODELS = [("single", (), {}), ("single", ("swing_anisotropy",), {"aniso_eps": 0.05, "aniso_alpha": -0.2}),
+          ("single", ("swing_anisotropy",), {"aniso_eps": 0.001, "aniso_alpha": 0.3}),
+          ("single", ("damping",), {"loss_swing": 0.003, "loss_bounce": 0.01}), ("double", (), {})]
+"""(model, effects, parameters): the ideal pendulum (a degenerate swing pair), an anisotropy that
+splits the pair apart and one that keeps it paired, damped modes, the double pendulum."""
+
+
+@pytest.mark.parametrize("model, effect, params", MODELS)
 def test_native_likelihood_equals_the_numpy_one(record, monkeypatch, model, effect, params):
     """The C loop over bins (peterfmu.fastlik, S = V M V^H from M's entries, Cholesky, K_k =
     L^-1 dS_k L^-H) gives the numpy path's log-likelihood, gradient and Fisher information: the ideal
@@ -427,9 +431,7 @@ def test_native_likelihood_equals_the_numpy_one(record, monkeypatch, model, effe
         assert np.allclose(F2, np.where(np.outer(rows, rows), F1, 0.0), rtol=1e-12, atol=0)
 
 
-@pytest.mark.parametrize("model, effect, params", [
-    ("single", (), {}), ("single", ("swing_anisotropy",), {"aniso_eps": 0.05, "aniso_alpha": -0.2}),
-    ("single", ("damping",), {"loss_swing": 0.003, "loss_bounce": 0.01}), ("double", (), {})])
+@pytest.mark.parametrize("model, effect, params", MODELS)
 def test_mode_frequencies_from_the_eigenvalues_alone_are_the_modal_ones(record, model, effect, params):
     """likelihood.mode_frequencies (the searches' line placement) gives modal()'s freqs_hz: the same
     LAPACK eigenvalues with and without eigenvectors on these models (tolerance 1e-12 relative)."""

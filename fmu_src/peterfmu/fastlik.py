@@ -70,37 +70,44 @@ def _library():
     return _LIB["lib"]
 
 
-def native():
-    """The C function ``pf_whittle``, or None (no gcc, or ``PETERFMU_NATIVE=0``)."""
+_INT, _PTR, _DOUBLE = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
+_SIGNATURES = {  # the C functions' result and argument types
+    "pf_whittle": (_INT, [_INT] * 3 + [_PTR] + [_INT] + [_PTR] * 3 + [_INT] + [_PTR] * 4 + [_INT] * 2 + [_PTR] * 7),
+    "pf_kernels": (None, [_INT] * 2 + [_PTR] * 2 + [_INT] + [_PTR] * 8),
+    "pf_coefficients": (_INT, [_INT] * 3 + [_PTR] * 2 + [_DOUBLE] + [_PTR] * 4),
+}
+
+
+def _bind(name: str):
+    """The library's C function ``name`` with its signature (:data:`_SIGNATURES`, set once), or
+    None where the library is not available."""
     lib = _library()
     if lib is None:
         return None
-    if "f" not in _LIB:
-        f = lib.pf_whittle
-        f.restype = ctypes.c_int
-        f.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p] + [ctypes.c_int] + [ctypes.c_void_p] * 3 \
-            + [ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_int] * 2 + [ctypes.c_void_p] * 7
-        _LIB["f"] = f
-    return _LIB["f"]
+    if name not in _LIB:
+        f = getattr(lib, name)
+        f.restype, f.argtypes = _SIGNATURES[name]
+        _LIB[name] = f
+    return _LIB[name]
+
+
+def native():
+    """The C function ``pf_whittle``, or None (no gcc, or ``PETERFMU_NATIVE=0``)."""
+    return _bind("pf_whittle")
 
 
 def kernels(mu, b, L: int):
     """The eight arrays of :class:`peterfmu.spectral.Kernels` (in its field order) of the poles ``mu``
     (nb, m) at the bins ``b`` (nb,) of segments of ``L`` samples, from ``native/kernels.c``; None
     where the library is not available."""
-    lib = _library()
-    if lib is None:
+    f = _bind("pf_kernels")
+    if f is None:
         return None
-    if "k" not in _LIB:
-        f = lib.pf_kernels
-        f.restype = None
-        f.argtypes = [ctypes.c_int] * 2 + [ctypes.c_void_p] * 2 + [ctypes.c_int] + [ctypes.c_void_p] * 8
-        _LIB["k"] = f
     mu = np.ascontiguousarray(mu, complex)
     b = np.ascontiguousarray(b, float)
     nb, m = mu.shape
     out = [np.empty((nb, m)) for _ in range(4)] + [np.empty((nb, m), complex) for _ in range(4)]
-    _LIB["k"](nb, m, mu.ctypes.data, b.ctypes.data, int(L), *(a.ctypes.data for a in out))
+    f(nb, m, mu.ctypes.data, b.ctypes.data, int(L), *(a.ctypes.data for a in out))
     return out
 
 
@@ -108,19 +115,15 @@ def coefficients(nm: int, nc: int, members, x, kappa, wp: float, order=None):
     """The values' coefficients of M's entries (complex, 8 nm + nc + 16 npair) for the nuisance
     vector ``x`` (:meth:`peterfmu.likelihood.NuisanceFit.vector`) of a model with ``nm`` modes
     (``kappa``), ``nc`` channels and the paired modes ``members`` (intc); with ``order`` (intc) also
-    those of dM/dx_k's, ordered (``native/whittle.c``, ``pf_coefficients``). The library must be
-    loaded (:func:`native`)."""
-    if "c" not in _LIB:
-        f = _LIB["lib"].pf_coefficients
-        f.restype = ctypes.c_int
-        f.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p] * 2 + [ctypes.c_double] + [ctypes.c_void_p] * 4
-        _LIB["c"] = f
+    those of dM/dx_k's, ordered (``native/whittle.c``, ``pf_coefficients``). For the native
+    likelihood only: the library must be available (:func:`native`)."""
+    f = _bind("pf_coefficients")
     npair = len(members) // 2
     x = np.ascontiguousarray(x, float)
     kappa = np.ascontiguousarray(kappa, complex)
     mcoef = np.empty(8 * nm + nc + 16 * npair, complex)
     dcoef = None if order is None else np.empty(len(order), complex)
-    status = _LIB["c"](nm, nc, npair, x.ctypes.data, kappa.ctypes.data, wp, members.ctypes.data,
+    status = f(nm, nc, npair, x.ctypes.data, kappa.ctypes.data, wp, members.ctypes.data,
                        None if order is None else order.ctypes.data, mcoef.ctypes.data,
                        None if dcoef is None else dcoef.ctypes.data)
     if status != 0:

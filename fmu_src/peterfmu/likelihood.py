@@ -828,14 +828,11 @@ def _kernel_table(ker, lo, hi) -> np.ndarray:
                       np.ones((len(D), 1)), pair])
 
 
-def _coherent(p, phase, derivative=True):
-    """r = p (u + i v) / sqrt(1 + u^2 + v^2) (|r| < p) and its derivatives in u and v (None
-    without ``derivative``)."""
+def _coherent(p, phase):
+    """r = p (u + i v) / sqrt(1 + u^2 + v^2) (|r| < p) and its derivatives in u and v."""
     u, v = phase
     s = np.sqrt(1.0 + u * u + v * v)
     r = p * (u + 1j * v) / s
-    if not derivative:
-        return r, None, None
     du = p * ((1.0 + v * v) - 1j * u * v) / s ** 3
     dv = p * (-u * v + 1j * (1.0 + u * u)) / s ** 3
     return r, du, dv
