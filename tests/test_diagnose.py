@@ -323,3 +323,87 @@ def test_a_polish_that_raises_the_error_is_not_kept():
     assert abs(start.parameters["eta0"] - search["eta0"]) < 1e-5
     fit = pb.polish(start, ("theta0", "eta0"))
     assert pb.evaluate(fit).error <= pb.evaluate(start).error * (1 + 1e-3)
+
+
+def _counted(f):
+    calls = []
+
+    def g(u):
+        calls.append(np.array(u, float))
+        return f(np.asarray(u, float))
+    return g, calls
+
+
+def test_a_nelder_mead_restart_where_no_step_of_its_size_improves_costs_two_evaluations_per_axis():
+    """compare.nelder_mead restarts with a smaller simplex only where a step of that size along
+    some axis beats the point the last run stopped at (on a bowl, the first run's optimum): the
+    restart then costs 2 n evaluations and changes nothing. Reference: the first run alone (same
+    scipy options). Tolerance: exact."""
+    from peterfmu.compare import nelder_mead
+    bowl = lambda u: float(np.sum((u - np.array([0.3, -0.7])) ** 2 * np.array([1.0, 4.0])))
+    one, calls_one = _counted(bowl)
+    u1, f1 = nelder_mead(one, 2, (1.0,), xatol=1e-3, fatol=1e-6, maxfev=200)
+    two, calls_two = _counted(bowl)
+    u2, f2 = nelder_mead(two, 2, (1.0, 0.2), xatol=1e-3, fatol=1e-6, maxfev=200)
+    assert np.array_equal(u1, u2) and f1 == f2
+    assert len(calls_two) == len(calls_one) + 4
+
+
+def test_a_nelder_mead_restart_still_runs_where_a_step_of_its_size_improves():
+    """The restart is kept where it can gain: after a first run cut short (maxfev 6, far from the
+    bowl's minimum) the restart, cut short alike, goes on toward it. Reference: the first run
+    alone. Tolerance: the restarted result strictly lower."""
+    from peterfmu.compare import nelder_mead
+    bowl = lambda u: float(np.sum((u - np.array([0.3, -0.7])) ** 2 * np.array([1.0, 4.0])))
+    u1, f1 = nelder_mead(bowl, 2, (1.0,), xatol=1e-4, fatol=1e-8, maxfev=6)
+    u2, f2 = nelder_mead(bowl, 2, (1.0, 0.2), xatol=1e-4, fatol=1e-8, maxfev=6)
+    assert f1 > 1e-2 and f2 < f1
+
+
+def test_a_one_parameter_search_on_a_flat_profile_stops_once_its_best_values_agree():
+    """compare.brent stops where its three lowest values lie within fatol, the lowest between the
+    others: on a profile varying by 0.02 over the bracket, with a jitter of 2e-4 as the nuisance
+    fits leave (a re-estimate the record hardly sees; scipy's bounded Brent took 22 evaluations at
+    xatol 1e-4) it stops within 10 and ends within fatol of the true minimum. Tolerance: fatol =
+    1e-3, the diagnosis' value."""
+    from peterfmu.compare import BRENT_FATOL, brent
+    flat = lambda u: 0.02 * (u + 0.8) ** 2 + 2e-4 * np.sin(300.0 * u)
+    g, calls = _counted(flat)
+    u, fun = brent(g, xatol=1e-4, fatol=BRENT_FATOL)
+    assert len(calls) <= 10
+    assert fun + 2e-4 < BRENT_FATOL and fun == flat(u)
+
+
+def test_a_one_parameter_search_follows_a_slope_to_the_end_of_its_bracket():
+    """On a gentle slope toward the bracket's end the lowest values crowd at that end and agree
+    within fatol long before it: brent must not stop there (the inertia asymmetry of the benchmark
+    record stopped 0.04 short in log-likelihood before this rule). Tolerance: within 1e-3 of the
+    end, 1e-4 in value."""
+    from peterfmu.compare import BRENT_FATOL, brent
+    slope = lambda u: -0.05 * u
+    u, fun = brent(slope, xatol=1e-4, fatol=BRENT_FATOL)
+    assert u > 1.0 - 1e-3 and fun < slope(1.0) + 1e-4
+
+
+def test_a_one_parameter_search_on_a_sharp_profile_still_reaches_its_tolerance():
+    """A profile thousands of units deep over a hundredth of the bracket (a re-estimate that moves
+    a resolved line) is not flat at any stage: brent places it to xatol as scipy's Brent does.
+    Tolerance: 1e-4 (the diagnosis' xatol) of the optimum at 0.0045."""
+    from peterfmu.compare import BRENT_FATOL, brent
+    sharp = lambda u: 1e9 * (u - 0.0045) ** 2
+    u, _ = brent(sharp, xatol=1e-4, fatol=BRENT_FATOL)
+    assert abs(u - 0.0045) < 1e-4
+
+
+def test_ranking_a_smooth_one_parameter_profile_finds_its_best_grid_point_in_twenty_evaluations():
+    """Problem._rank_line (the likelihood's ranking of grid points the line positions cannot tell
+    apart, along one parameter): coarse points, then halving the gaps beside the best, reaches the
+    best of 122 grid points of a smooth profile with about 20 evaluations instead of ranking 60.
+    Reference: the argmin over all 122. Tolerance: exact."""
+    from peterfmu.compare import Problem
+    line = list(range(100, 222))
+    prof = {i: (i - 171.3) ** 2 + 3.0 * np.sin(i / 7.0) for i in line}
+    seen = []
+    ranked = Problem._rank_line(line, lambda i: seen.append(i) or prof[i])
+    assert min(ranked, key=ranked.get) == min(line, key=prof.get)
+    assert len(seen) <= 22 and len(set(seen)) == len(seen)

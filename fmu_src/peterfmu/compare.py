@@ -305,14 +305,19 @@ class Problem:
         good = [i for sc, _, i in scored if np.isfinite(sc) and sc <= scored[0][0] + 0.5]
         if len(good) > 1 and near is None:
             # the line positions cannot choose among these (e.g. a direction): the likelihood does
-            pick = [good[j] for j in np.unique(np.linspace(0, len(good) - 1, min(len(good), 60)).astype(int))]
-            lik = []
-            for i in pick:
+            def lik(i):
                 try:
-                    lik.append((-self.profile(effects, {**base_params, **pts[i]}, core=True)[0], i))
+                    return -self.profile(effects, {**base_params, **pts[i]}, core=True)[0]
                 except (ParameterError, np.linalg.LinAlgError):
-                    pass
-            order = [i for _, i in sorted(lik)] + [i for i in good if i not in pick]
+                    return np.inf
+
+            if len(search) == 1:
+                ranked = self._rank_line(sorted(good), lik)  # (the 1-D grid's points are in order)
+            else:
+                pick = [good[j] for j in np.unique(np.linspace(0, len(good) - 1, min(len(good), 60)).astype(int))]
+                ranked = {i: lik(i) for i in pick}
+            done = sorted((v, i) for i, v in ranked.items() if np.isfinite(v))
+            order = [i for _, i in done] + [i for i in good if i not in ranked]
         else:
             order = [i for sc, _, i in scored if np.isfinite(sc)]
 
@@ -340,6 +345,26 @@ class Problem:
                     kept.append(p)
             out = kept
         return out or [dict(base_params)]
+
+    @staticmethod
+    def _rank_line(line, lik, coarse: int = 13):
+        """``lik`` (lower is better) at points of ``line`` (grid indices in order along one
+        parameter): at ``coarse`` of them evenly spaced, then halving the gaps either side of the
+        best so far down to neighbours (about 20 evaluations where 60 evenly spaced were ranked:
+        the profile along one parameter the line positions do not see is smooth). Returns
+        {index: value} of those evaluated."""
+        js = sorted(set(np.linspace(0, len(line) - 1, min(coarse, len(line))).astype(int)))
+        vals = {j: lik(line[j]) for j in js}
+        while True:
+            done = sorted(vals)
+            best = min(done, key=lambda j: vals[j])
+            k = done.index(best)
+            mids = [(a + b) // 2 for a, b in ((done[k - 1] if k else best, best),
+                                               (best, done[k + 1] if k + 1 < len(done) else best)) if b - a > 1]
+            if not mids:
+                return {line[j]: v for j, v in vals.items()}
+            for j in mids:
+                vals[j] = lik(line[j])
 
     def _match_lines(self, effects, p, search):
         """``p`` moved (Nelder-Mead on :meth:`line_mismatch`, no likelihood) until the modes sit on
@@ -398,12 +423,9 @@ class Problem:
                 return -ll
 
             if len(names) == 1:  # a bracket of one grid step either side, Brent's method
-                f0 = f(np.zeros(1))
-                res = minimize_scalar(lambda u: f(np.atleast_1d(u)), bounds=(-1.0, 1.0), method="bounded",
-                                      options=dict(xatol=1e-4))
-                u, fun = (np.atleast_1d(res.x), res.fun) if res.fun < f0 else (np.zeros(1), f0)
-                if res.fun >= f0:
-                    f(u)  # leave the warm start at the chosen point
+                u, fun = brent(lambda u: f(np.atleast_1d(u)), xatol=1e-4, fatol=BRENT_FATOL)
+                u = np.atleast_1d(u)
+                f(u)  # leave the warm start at the chosen point (cached)
             elif SEARCH == "nelder-mead":
                 u, fun = nelder_mead(f, len(names), (1.0, 0.2), xatol=1e-3, fatol=0.05,
                                      maxfev=60 * len(names) + 20)
@@ -696,7 +718,8 @@ def curvature(f, x0, h0, max_rounds: int = 6):
 
 def nelder_mead(f, n, sizes, xatol, fatol, maxfev):
     """Minimise f over R^n from 0 by Nelder-Mead, restarted with a fresh simplex of each size in
-    ``sizes`` (NM stalls in long valleys; a restart from where it stopped gets it moving again).
+    ``sizes`` (NM stalls in long valleys; a restart from where it stopped gets it moving again),
+    each only where a step of its size along an axis improves on that point.
 
     Returns
     -------
@@ -707,11 +730,60 @@ def nelder_mead(f, n, sizes, xatol, fatol, maxfev):
     """
     u, fun = np.zeros(n), None
     for size in sizes:
+        if fun is not None:
+            # a restart only where a step of its size along some axis improves on where the last
+            # run stopped (2 n evaluations): a simplex of that size around an optimum takes 50-140
+            # evaluations to shrink onto it again (on the benchmark record 344 cold fits, a tenth
+            # of the diagnosis, for a total gain of 0.016)
+            probe = [u + s * size * e for e in np.eye(n) for s in (1.0, -1.0)]
+            if not min(f(p) for p in probe) < fun:
+                break
         res = minimize(f, u, method="Nelder-Mead",
                        options=dict(xatol=xatol, fatol=fatol, maxfev=maxfev,
                                     initial_simplex=u + size * np.vstack([np.zeros(n), np.eye(n)])))
         u, fun = res.x, res.fun
     return u, fun
+
+
+def brent(f, xatol, fatol):
+    """Minimise f over [-1, 1] by Brent's method (scipy's bounded one) from 0: to ``xatol``, or
+    until the three lowest values seen lie within ``fatol`` of one another, the lowest between the
+    other two (a profile that flat
+    has no more than that to give; the re-estimate of a parameter the record hardly constrains took
+    22 evaluations to place its optimum to 1e-4 grid steps where the values over the bracket
+    differed by 0.02).
+
+    Returns
+    -------
+    u : float
+        The best point seen (0 if none beat it).
+    fun : float
+        f(u).
+    """
+    seen = [(f(0.0), 0.0)]
+
+    def g(u):
+        seen.append((f(float(u)), float(u)))
+        low = sorted(seen)[:3]
+        # (the lowest between the other two: on a slope to the bracket's end they crowd there too)
+        if len(low) == 3 and low[2][0] - low[0][0] < fatol and (low[1][1] - low[0][1]) * (low[2][1] - low[0][1]) < 0:
+            raise _Flat
+        return seen[-1][0]
+
+    try:
+        minimize_scalar(g, bounds=(-1.0, 1.0), method="bounded", options=dict(xatol=xatol))
+    except _Flat:
+        pass
+    fun, u = min(seen)
+    return u, fun
+
+
+class _Flat(Exception):
+    """Raised inside :func:`brent`'s objective to end the search."""
+
+
+BRENT_FATOL = 1e-3
+"""The 1-D searches stop where their three lowest values agree to this [log-likelihood]."""
 
 
 @dataclass
