@@ -432,6 +432,53 @@ def test_native_likelihood_equals_the_numpy_one(record, monkeypatch, model, effe
 
 
 @pytest.mark.parametrize("model, effect, params", MODELS)
+def test_native_scores_of_every_bin_equal_the_deviance_and_diagonal_of_the_numpy_spectra(record, model, effect,
+                                                                                          params):
+    """Whittle.scores (the comparison's deviance and model diagonal from the C terms, at every bin
+    of the record) against numpy's S over the same bins: deviance() and diag S. Tolerances: the
+    diagonal 1e-12 relative (the same sums in another order); the per-bin deviance 1e-4 absolute
+    (values 40-240; at the swing line S's condition number reaches 2e11, and there both paths lie
+    up to 1.4e-4 from a 40-digit evaluation of the same S and P, mostly log det P's own round-off,
+    and up to 4.1e-5 from each other), its mean 1e-9 relative."""
+    from peterfmu import fastlik
+    from peterfmu.effects import resolve
+    from peterfmu.likelihood import deviance
+    if fastlik.native() is None:
+        pytest.skip("no C compiler: the numpy path is the only one")
+    s = cross_spectra(record.outputs, 25.0, OUTPUTS)
+    md = modal(assemble(model, _values(model, effect, params), resolve(effect)), s, list(range(6)))
+    w = Whittle(s, active_bins(s, md.freqs_hz))
+    nf = w.fit_nuisance(md)
+    ker = w.kernels(md, (np.arange(len(s.freqs)) + s.first_bin).astype(float))
+    S = w.expected(md, ker, nf)
+    terms, diag = w.scores(md, ker, nf, fastlik.Arrays(P=(s.P, complex)))
+    nc = len(s.channels)
+    d_native = 2.0 * s.nu * (terms - np.linalg.slogdet(s.P)[1] - nc)
+    d_numpy = deviance(S, s.P, s.nu)
+    assert np.allclose(diag, np.einsum("bii->bi", S).real, rtol=1e-12, atol=0)
+    assert np.max(np.abs(d_native - d_numpy)) < 1e-4
+    assert np.mean(d_native) == pytest.approx(np.mean(d_numpy), rel=1e-9, abs=0)
+
+
+def test_the_comparison_scores_alike_with_and_without_the_native_likelihood(record, monkeypatch):
+    """compare's error and per-channel breakdown from the native terms (Whittle.scores) and from
+    numpy's S (PETERFMU_NATIVE=0, the fallback) on the ideal model's fit. Tolerance: 1e-9 relative
+    (the per-bin round-off of the test above, averaged over 20 000 bins)."""
+    from peterfmu.compare import Problem
+    from peterfmu.synth import as_measurement
+    pb = Problem(as_measurement(record))
+    fit = pb.fit((), ())
+    native = pb.evaluate(fit)
+    monkeypatch.setenv("PETERFMU_NATIVE", "0")
+    pb._evaluated = []
+    numpy_ = pb.evaluate(fit)
+    assert numpy_ is not native
+    assert native.error == pytest.approx(numpy_.error, rel=1e-9, abs=0)
+    for ch, bands in numpy_.by_channel.items():
+        assert native.by_channel[ch] == pytest.approx(bands, rel=1e-9, abs=0)
+
+
+@pytest.mark.parametrize("model, effect, params", MODELS)
 def test_mode_frequencies_from_the_eigenvalues_alone_are_the_modal_ones(record, model, effect, params):
     """likelihood.mode_frequencies (the searches' line placement) gives modal()'s freqs_hz: the same
     LAPACK eigenvalues with and without eigenvectors on these models (tolerance 1e-12 relative)."""

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
+from . import fastlik
 from .effects import CATALOGUE, resolve
 from .likelihood import Whittle, active_bins, deviance, expected_deviance, modal, mode_frequencies
 from .lines import find_lines, local_continuum, peak_shape
@@ -206,6 +207,7 @@ class Problem:
         self._core_profiles = {}  # (effects, parameters) -> cold line-core nuisance fit (see profile)
         self.logdet_p = np.linalg.slogdet(self.spectra.P)[1]  # (every comparison's deviance needs it)
         self._evaluated = []  # (fit, comparison) of the last evaluations
+        self.all_bins = None  # the Welch matrices of every bin for the native likelihood (see _model_scores)
 
     # -- models -------------------------------------------------------------------------------
     def values(self, effects, params=None) -> Values:
@@ -851,14 +853,33 @@ def _band_label(lo, hi):
     return f"{lo:g}-{hi:g} Hz" if np.isfinite(hi) else f">{lo:g} Hz"
 
 
+def _model_scores(problem: Problem, fit: Fit):
+    """Per-bin deviance of the record against the fitted model, the model's diagonal (nb, nc) and
+    the model's :class:`~peterfmu.likelihood.Modal`: from the native likelihood's terms where it
+    is available (the deviance is 2 nu (log det S + tr(S^-1 P) - log det P - nc); 20 000 bins in
+    0.03 s instead of 0.12 s, and a diagnosis scores every candidate), else from S itself."""
+    s = problem.spectra
+    md = problem.modal(fit.effects, fit.parameters)
+    nc = len(problem.channels)
+    ker = problem.whittle.kernels(md, (np.arange(len(s.freqs)) + s.first_bin).astype(float))
+    if problem.all_bins is None:
+        problem.all_bins = fastlik.Arrays(P=(s.P, complex))
+    try:
+        native = problem.whittle.scores(md, ker, fit.nuisance, problem.all_bins)
+    except np.linalg.LinAlgError:  # (S not positive definite by round-off: the numpy path copes)
+        native = None
+    if native is not None:
+        terms, diag_m = native
+        return 2.0 * s.nu * (terms - problem.logdet_p - nc), diag_m, md
+    S = problem.whittle.expected(md, ker, fit.nuisance)
+    return deviance(S, s.P, s.nu, problem.logdet_p), np.einsum("bii->bi", S).real, md
+
+
 def _comparison(problem: Problem, fit: Fit) -> Comparison:
     s = problem.spectra
-    S, md = model_spectra(problem, fit)
-    nc = len(problem.channels)
-    d = deviance(S, s.P, s.nu, problem.logdet_p)
-    error = float(np.mean(d) / expected_deviance(s.nu, nc))
+    d, diag_m, md = _model_scores(problem, fit)
+    error = float(np.mean(d) / expected_deviance(s.nu, len(problem.channels)))
     diag_d = np.einsum("bii->bi", s.P).real
-    diag_m = np.einsum("bii->bi", S).real
     ratio = diag_d / diag_m
     dch = 2 * s.nu * (ratio - np.log(ratio) - 1.0) / expected_deviance(s.nu, 1)
     by_channel = {}

@@ -407,6 +407,22 @@ class Whittle:
                                             self.wp, basis.order if derivative else None)
         return (basis, ker.table, mcoef) + ((dcoef,) if derivative else ())
 
+    def scores(self, m: Modal, ker, nf: NuisanceFit, P):
+        """Per-bin log det S + tr(S^-1 P) (nb,) and the diagonal of S (nb, nc) at the bins of
+        ``ker``, from the native likelihood (:func:`peterfmu.fastlik.whittle_terms`; ``P``: the
+        Welch matrices at those bins as ``fastlik.Arrays``), without forming S in numpy: the
+        diagonal is the entries' values times |V| products, sum_e coef_e kt[b, mk_e] V[i, mr_e]
+        conj(V[i, mc_e]). None where the library is not available. Raises
+        numpy.linalg.LinAlgError where an S is not positive definite."""
+        if fastlik.native() is None:
+            return None
+        basis, table, mcoef = self._entries(m, ker, nf)
+        terms = fastlik.whittle_terms(basis, table, mcoef, P)[0]
+        V = basis.V
+        G = np.zeros((table.kt.shape[1], V.shape[0]), complex)
+        np.add.at(G, basis.mk, mcoef[:, None] * (V[:, basis.mr] * V[:, basis.mc].conj()).T)
+        return terms, (table.kt @ G).real
+
     def _entry_layout(self, m: Modal):
         """The basis and :class:`_EntryIndex` of :meth:`_entries` for ``m`` (kept with the model)."""
         key = ("entries", self.s.df)
