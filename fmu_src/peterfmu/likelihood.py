@@ -755,8 +755,11 @@ class Whittle:
             return -val / scale, -grad[k] / scale
 
         scale = abs(ll) + 1.0
+        # (maxls 8, not 20: where scoring ran out of damping the point is mostly an optimum already,
+        # and the first line search failed after 20 trials in 109 of the benchmark record's 200
+        # finishes; with 8 those cost 9 and the others end where they did, to 0.003)
         res = minimize(f, x[k], jac=True, method="L-BFGS-B", bounds=list(zip(lo[k], hi[k])),
-                       options=dict(maxiter=2000, ftol=tol / scale, gtol=1e-12))
+                       options=dict(maxiter=2000, ftol=tol / scale, gtol=1e-12, maxls=8))
         if -res.fun * scale > ll:
             x = x.copy()
             x[k] = res.x
