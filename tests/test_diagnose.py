@@ -301,6 +301,33 @@ def test_the_polish_reaches_a_sharp_optimum_beside_models_without_an_equilibrium
     assert abs(fit.parameters["lever_kx"] - opt["lever_kx"]) < 1e-5
 
 
+def test_a_polish_at_its_optimum_fits_each_point_once():
+    """Problem.polish asks the full likelihood for each parameter point once: L-BFGS-B returns to
+    points it has seen (its start, after a line search that failed), and a fresh warm start there
+    gave another value each time, so a polish at the optimum chased round-off (22 full-band fits
+    for 0.003 on the benchmark record). Started at the bundled story's second-step optimum (``opt``
+    of the test above). Tolerance: no point twice; the polish no lower than its start."""
+    from peterfmu.compare import Fit, Problem
+    from peterfmu.measurement import read_hdf5
+    from peterfmu.story import DATA
+    pb = Problem(read_hdf5(DATA), "single", None)
+    effects = ("swing_anisotropy", "lever_coupling")
+    opt = dict(aniso_eps=0.05219871307543314, aniso_alpha=-0.22933549200444361, lever_kx=11.727960699195807,
+               lever_ky=-2.2372398716854534)
+    ll, nf = pb.profile(effects, opt)
+    asked = []
+    profile = pb.profile
+
+    def counted(effects, params=None, start=None, core=False):
+        if start is not None:
+            asked.append(tuple(params[k] for k in opt))
+        return profile(effects, params, start=start, core=core)
+    pb.profile = counted
+    fit = pb.polish(Fit(effects, opt, ll, nf, 4), tuple(opt))
+    assert asked and len(set(asked)) == len(asked)
+    assert fit.loglike >= ll
+
+
 def test_a_polish_that_raises_the_error_is_not_kept():
     """The likelihood takes the bins away from every line as sensor noise alone, the error sees all
     bins. Under eq. (1), on the bundled story, misalignment at 36.3 / -6.9 mrad with its swing modes

@@ -567,16 +567,26 @@ class Problem:
         bounds = [self.bounds(fit.effects, n) for n in names]
         scale = np.array([_step(n, v, b) for n, v, b in zip(names, x0, bounds)])
         best = {"fit": fit}
+        # each point once: L-BFGS-B asks for the same point again (its start, after a failed line
+        # search), and a warm start from a better nuisance then gave it another value there (a
+        # polish already at its optimum took 22 full-band fits instead of 6, chasing 0.003)
+        seen = {}
 
         def fg(u):
             x = x0 + u * scale
+            key = x.tobytes()
+            if key not in seen:
+                seen[key] = value(x)
+            return seen[key]
+
+        def value(x):
             if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
-                return 1e300, np.zeros(len(u))
+                return 1e300, np.zeros(len(x))
             params = {**fit.parameters, **dict(zip(names, x))}
             try:
                 ll, nf = self.profile(fit.effects, params, start=best["fit"].nuisance)
             except (ParameterError, np.linalg.LinAlgError):
-                return 1e300, np.zeros(len(u))
+                return 1e300, np.zeros(len(x))
             if ll > best["fit"].loglike:
                 best["fit"] = Fit(fit.effects, params, ll, nf, fit.n_fitted)
             g = self.envelope_gradient(fit.effects, params, names, nf, 1e-4 * scale, ll, self.whittle)
