@@ -760,10 +760,9 @@ def nelder_mead(f, n, sizes, xatol, fatol, maxfev):
 def brent(f, xatol, fatol):
     """Minimise f over [-1, 1] by Brent's method (scipy's bounded one) from 0: to ``xatol``, or
     until the three lowest values seen lie within ``fatol`` of one another, the lowest between the
-    other two (a profile that flat
-    has no more than that to give; the re-estimate of a parameter the record hardly constrains took
-    22 evaluations to place its optimum to 1e-4 grid steps where the values over the bracket
-    differed by 0.02).
+    other two (a profile that flat has no more than that to give; the re-estimate of a parameter
+    the record hardly constrains took 22 evaluations to place its optimum to 1e-4 grid steps where
+    the values over the bracket differed by 0.02).
 
     Returns
     -------
@@ -850,12 +849,16 @@ class Comparison:
         return list(out.values())
 
 
-def model_spectra(problem: Problem, fit: Fit):
-    """The fitted model's expected Welch matrices at every bin of the record's spectra."""
+def _every_bin(problem: Problem, fit: Fit):
+    """The fitted model's modes and their line-shape kernels at every bin of the record's spectra."""
     md = problem.modal(fit.effects, fit.parameters)
     s = problem.spectra
-    bins = np.arange(len(s.freqs)) + s.first_bin
-    ker = problem.whittle.kernels(md, bins.astype(float))
+    return md, problem.whittle.kernels(md, (np.arange(len(s.freqs)) + s.first_bin).astype(float))
+
+
+def model_spectra(problem: Problem, fit: Fit):
+    """The fitted model's expected Welch matrices at every bin of the record's spectra."""
+    md, ker = _every_bin(problem, fit)
     return problem.whittle.expected(md, ker, fit.nuisance), md
 
 
@@ -867,11 +870,10 @@ def _model_scores(problem: Problem, fit: Fit):
     """Per-bin deviance of the record against the fitted model, the model's diagonal (nb, nc) and
     the model's :class:`~peterfmu.likelihood.Modal`: from the native likelihood's terms where it
     is available (the deviance is 2 nu (log det S + tr(S^-1 P) - log det P - nc); 20 000 bins in
-    0.03 s instead of 0.12 s, and a diagnosis scores every candidate), else from S itself."""
+    0.05 s instead of 0.1 s, and a diagnosis scores every candidate), else from S itself."""
     s = problem.spectra
-    md = problem.modal(fit.effects, fit.parameters)
     nc = len(problem.channels)
-    ker = problem.whittle.kernels(md, (np.arange(len(s.freqs)) + s.first_bin).astype(float))
+    md, ker = _every_bin(problem, fit)
     if problem.all_bins is None:
         problem.all_bins = fastlik.Arrays(P=(s.P, complex))
     try:
