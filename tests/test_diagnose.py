@@ -267,6 +267,12 @@ def test_a_stiffer_torsion_fibre_is_named_kappa_t_and_fitted_right():
     assert res.errors["kappa_t"] < 0.05 * 7.5e-9, res.errors
 
 
+STORY_STEP2_OPT = dict(aniso_eps=0.05219871307543314, aniso_alpha=-0.22933549200444361,
+                       lever_kx=11.727960699195807, lever_ky=-2.2372398716854534)
+"""The bundled story's consistent second step (swing_anisotropy + lever_coupling) as the diagnosis
+fitted it on 2026-12-18: the polish tests' optimum."""
+
+
 def test_the_polish_reaches_a_sharp_optimum_beside_models_without_an_equilibrium(monkeypatch):
     """Problem.polish on the bundled story (swing_anisotropy + lever_coupling, the consistent path's
     second step): the full likelihood is sharp in the lever coupling (1e6 per search unit), and a
@@ -275,16 +281,16 @@ def test_the_polish_reaches_a_sharp_optimum_beside_models_without_an_equilibrium
     (as there, from the search's nuisance) the line search gave up at once and the polish returned
     its start (a round-off-level change of the kernels made the story end at error 0.977 instead of
     0.959). Here every model more than 10 rad/m (10 search units) from the start has no
-    equilibrium. ``opt`` is the diagnosis' fit of that step (2026-12-18). Tolerance: the polish ends
-    within 0.1 of the optimum's log-likelihood, lever_kx within 1e-5 rad/m of it (sigma ~2e-5)."""
+    equilibrium. ``opt`` is the diagnosis' fit of that step (:data:`STORY_STEP2_OPT`). Tolerance:
+    the polish ends within 0.1 of the optimum's log-likelihood, lever_kx within 1e-5 rad/m of it
+    (sigma ~2e-5)."""
     from peterfmu.compare import Fit, Problem
     from peterfmu.measurement import read_hdf5
     from peterfmu.parameters import ParameterError
     from peterfmu.story import DATA
     pb = Problem(read_hdf5(DATA), "single", None)
     effects = ("swing_anisotropy", "lever_coupling")
-    opt = dict(aniso_eps=0.05219871307543314, aniso_alpha=-0.22933549200444361, lever_kx=11.727960699195807,
-               lever_ky=-2.2372398716854534)
+    opt = STORY_STEP2_OPT
     ll_opt = pb.profile(effects, opt)[0]
     off = dict(opt, lever_kx=11.727552299058413, lever_ky=-2.237088156671493)
     ll_off, nf = pb.profile(effects, off)
@@ -305,15 +311,14 @@ def test_a_polish_at_its_optimum_fits_each_point_once():
     """Problem.polish asks the full likelihood for each parameter point once: L-BFGS-B returns to
     points it has seen (its start, after a line search that failed), and a fresh warm start there
     gave another value each time, so a polish at the optimum chased round-off (22 full-band fits
-    for 0.003 on the benchmark record). Started at the bundled story's second-step optimum (``opt``
-    of the test above). Tolerance: no point twice; the polish no lower than its start."""
+    for 0.003 on the benchmark record). Started at the bundled story's second-step optimum
+    (:data:`STORY_STEP2_OPT`). Tolerance: no point twice; the polish no lower than its start."""
     from peterfmu.compare import Fit, Problem
     from peterfmu.measurement import read_hdf5
     from peterfmu.story import DATA
     pb = Problem(read_hdf5(DATA), "single", None)
     effects = ("swing_anisotropy", "lever_coupling")
-    opt = dict(aniso_eps=0.05219871307543314, aniso_alpha=-0.22933549200444361, lever_kx=11.727960699195807,
-               lever_ky=-2.2372398716854534)
+    opt = STORY_STEP2_OPT
     ll, nf = pb.profile(effects, opt)
     asked = []
     profile = pb.profile

@@ -207,7 +207,7 @@ class Problem:
         self._core_profiles = {}  # (effects, parameters) -> cold line-core nuisance fit (see profile)
         self.logdet_p = np.linalg.slogdet(self.spectra.P)[1]  # (every comparison's deviance needs it)
         self._evaluated = []  # (fit, comparison) of the last evaluations
-        self.all_bins = None  # the Welch matrices of every bin for the native likelihood (see _model_scores)
+        self.all_bins = fastlik.Arrays(P=(self.spectra.P, complex))  # every bin's, for the native scores
 
     # -- models -------------------------------------------------------------------------------
     def values(self, effects, params=None) -> Values:
@@ -874,8 +874,6 @@ def _model_scores(problem: Problem, fit: Fit):
     s = problem.spectra
     nc = len(problem.channels)
     md, ker = _every_bin(problem, fit)
-    if problem.all_bins is None:
-        problem.all_bins = fastlik.Arrays(P=(s.P, complex))
     try:
         native = problem.whittle.scores(md, ker, fit.nuisance, problem.all_bins)
     except np.linalg.LinAlgError:  # (S not positive definite by round-off: the numpy path copes)

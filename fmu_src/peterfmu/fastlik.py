@@ -124,8 +124,8 @@ def coefficients(nm: int, nc: int, members, x, kappa, wp: float, order=None):
     mcoef = np.empty(8 * nm + nc + 16 * npair, complex)
     dcoef = None if order is None else np.empty(len(order), complex)
     status = f(nm, nc, npair, x.ctypes.data, kappa.ctypes.data, wp, members.ctypes.data,
-                       None if order is None else order.ctypes.data, mcoef.ctypes.data,
-                       None if dcoef is None else dcoef.ctypes.data)
+               None if order is None else order.ctypes.data, mcoef.ctypes.data,
+               None if dcoef is None else dcoef.ctypes.data)
     if status != 0:
         raise np.linalg.LinAlgError("too many channels or modes for the native likelihood")
     return mcoef, dcoef

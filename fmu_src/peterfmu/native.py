@@ -71,8 +71,9 @@ def write_sources(dest: Path, model: str, effects=()) -> list[Path]:
     """Copy the C sources and write the generated headers for ``model`` into ``dest``."""
     dest.mkdir(parents=True, exist_ok=True)
     files = []
+    likelihood = {p.name for p in LIKELIHOOD_SOURCES}  # (the diagnosis' C, not the FMUs')
     for f in sorted(SOURCES.glob("*.[ch]")):
-        if f.name in {p.name for p in LIKELIHOOD_SOURCES}:  # (the diagnosis' C, not the FMUs')
+        if f.name in likelihood:
             continue
         (dest / f.name).write_bytes(f.read_bytes())
         files.append(dest / f.name)
