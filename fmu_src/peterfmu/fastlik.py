@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-SOURCES = tuple(Path(__file__).resolve().parent / "native" / n for n in ("whittle.c", "kernels.c"))
+SOURCES = tuple(Path(__file__).resolve().parent / "native" / n for n in ("whittle.c", "kernels.c", "kalman.c"))
 _LIB = {}
 FLAGS = ("-shared", "-fPIC", "-O3", "-std=c99", "-fno-math-errno", "-fcx-limited-range")
 """gcc's flags (``-O3`` vectorizes the loops over the lanes of bins; ``-fno-math-errno`` lets it
@@ -75,6 +75,7 @@ _SIGNATURES = {  # the C functions' result and argument types
     "pf_whittle": (_INT, [_INT] * 3 + [_PTR] + [_INT] + [_PTR] * 3 + [_INT] + [_PTR] * 4 + [_INT] * 2 + [_PTR] * 7),
     "pf_kernels": (None, [_INT] * 2 + [_PTR] * 2 + [_INT] + [_PTR] * 8),
     "pf_coefficients": (_INT, [_INT] * 3 + [_PTR] * 2 + [_DOUBLE] + [_PTR] * 4),
+    "pf_kalman": (_INT, [_INT] * 5 + [_PTR] * 9 + [_DOUBLE] * 2 + [_PTR] * 4),
 }
 
 
@@ -94,6 +95,12 @@ def _bind(name: str):
 def native():
     """The C function ``pf_whittle``, or None (no gcc, or ``PETERFMU_NATIVE=0``)."""
     return _bind("pf_whittle")
+
+
+def kalman():
+    """The C function ``pf_kalman`` (the exact likelihood's loop, :func:`peterfmu.kalman.loglike`), or
+    None (no gcc, or ``PETERFMU_NATIVE=0``)."""
+    return _bind("pf_kalman")
 
 
 def kernels(mu, b, L: int):

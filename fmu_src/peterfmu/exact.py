@@ -1,0 +1,646 @@
+"""Maximum likelihood on the exact likelihood (:mod:`peterfmu.kalman`): fits, sigmas, score tests,
+likelihood ratios and the error a user watches.
+
+What a fit frees
+----------------
+* the physical parameters asked for (an effect's, or table rows re-estimated);
+* the noise levels a record identifies: the white sensor noise of every channel, and white forces
+  and torques on those inputs whose effect on the coordinates is not that of another input already
+  kept (:func:`identifiable_inputs`: in the 1-DoF pendulum ``tau_x`` drives theta exactly as
+  ``F_y`` does and ``tau_y`` eta as ``F_x``, so ``F_x, F_y, F_z, tau_z`` are fitted and ``tau_x,
+  tau_y`` held at zero; in the 2-DoF pendulum all six are told apart); with ``--noise red`` or
+  ``drift`` also the levels of those readout-noise states.
+
+The common scale of all noise covariances is concentrated out (every level times the same factor
+leaves the gains unchanged, so its optimum is closed-form, :meth:`peterfmu.kalman.LogLik.best_scale`):
+one sensor level is held as the reference during the search, and the levels are reported with the
+scale applied. The optimizer is L-BFGS-B on parameters measured in units of their own standard
+error (a diagonal curvature probe at the start sets them), with central-difference gradients
+evaluated in threads (the C loop releases the GIL).
+
+Uncertainties: the observed information (central-difference Hessian of log L in all free
+parameters, every noise level included, at the optimum) and the sandwich covariance
+H^-1 J H^-1 with J the outer products of the per-sample scores (martingale differences for
+innovations, so block sums of them are unbiased).
+"""
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize, nnls
+
+from . import kalman
+from .effects import resolve
+from .model import INPUTS, OUTPUTS, assemble
+from .parameters import ParameterError, Values
+
+
+class FitError(RuntimeError):
+    """A fit that could not be carried out (no valid model near the start, a singular filter)."""
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """Which readout-noise states the model carries (their levels are fitted).
+
+    Attributes
+    ----------
+    red_hz : tuple of float
+        Corner frequencies [Hz] of Ornstein-Uhlenbeck readout-noise states, one per channel each
+        (several corners a decade apart make a 1/f-like spectrum between them).
+    drift : bool
+        A random-walk drift per channel (in place of the constant offset).
+    offset : bool
+        A constant offset per channel (diffuse).
+    """
+
+    red_hz: tuple = ()
+    drift: bool = False
+    offset: bool = True
+
+    @classmethod
+    def parse(cls, text: str | None, fs: float, duration: float) -> "NoiseSpec":
+        """``--noise``: ``white`` (default), ``red`` (OU states at three corners a decade apart from
+        ten over the record length up), ``drift``, or both joined by ``+``."""
+        words = set((text or "white").replace(",", "+").split("+"))
+        allowed = {"white", "red", "drift"}
+        bad = words - allowed
+        if bad:
+            raise ParameterError(f"--noise {text!r}: {', '.join(sorted(bad))} unknown; allowed white, red, drift "
+                                 "or red+drift")
+        red = ()
+        if "red" in words:
+            f0 = 10.0 / duration
+            red = tuple(f for f in (f0, 10 * f0, 100 * f0) if f < fs / 4)
+        return cls(red_hz=red, drift="drift" in words)
+
+
+def identifiable_inputs(lin, rtol: float = 1e-6) -> tuple[str, ...]:
+    """The inputs whose white forcing a record can tell apart: greedily, in the order of
+    :data:`peterfmu.model.INPUTS`, those whose generalized-force covariance b b' (b = M^-1 B's
+    column) is not a combination of the ones kept before it."""
+    b = np.linalg.solve(lin.M, lin.B)
+    kept, basis = [], np.zeros((0, b.shape[0] ** 2))
+    for i, name in enumerate(INPUTS):
+        v = np.outer(b[:, i], b[:, i]).ravel()
+        nv = np.linalg.norm(v)
+        if nv == 0:
+            continue
+        v = v / nv
+        if len(basis):
+            v = v - basis.T @ (basis @ v)
+        if np.linalg.norm(v) > rtol:
+            kept.append(name)
+            basis = np.vstack([basis, v / np.linalg.norm(v)])
+    return tuple(kept)
+
+
+@dataclass
+class ExactFit:
+    """A model fitted to a record on the exact likelihood.
+
+    Attributes
+    ----------
+    effects : tuple of str
+    parameters : dict
+        Every physical value the fit used [its unit] (the fitted ones and those held).
+    names : tuple of str
+        The fitted physical parameters.
+    levels : dict
+        Noise levels (ASDs, see :class:`peterfmu.kalman.Noise`), the common scale applied.
+    loglike : float
+        Maximised log-likelihood.
+    n_free : int
+        Free parameters (physical and noise).
+    evaluations : int
+    """
+
+    effects: tuple
+    parameters: dict
+    names: tuple
+    levels: dict
+    loglike: float
+    n_free: int
+    evaluations: int = 0
+    converged: bool = True
+
+
+@dataclass
+class Covariance:
+    """Uncertainties of a fit (:meth:`Problem.covariance`).
+
+    Attributes
+    ----------
+    names : tuple of str
+        The fitted physical parameters, then ``ln_<level>`` for every noise level.
+    values : ndarray
+    observed : ndarray (k, k)
+        Inverse observed information (NaN rows for parameters held at a bound).
+    sandwich : ndarray (k, k) or None
+        H^-1 J H^-1.
+    held : tuple of str
+        Parameters at a bound of their range (no two-sided curvature: no sigma).
+    unconstrained : tuple of str
+        Parameters the record does not constrain (no curvature, or a sigma wider than the range).
+    """
+
+    names: tuple
+    values: np.ndarray
+    observed: np.ndarray
+    sandwich: np.ndarray | None
+    held: tuple = ()
+    unconstrained: tuple = ()
+
+    def sigma(self, name, kind="observed"):
+        i = self.names.index(name)
+        m = self.observed if kind == "observed" else self.sandwich
+        return float(np.sqrt(m[i, i])) if m is not None and np.isfinite(m[i, i]) and m[i, i] >= 0 else float("nan")
+
+    def correlation(self, names, kind="observed"):
+        idx = [self.names.index(n) for n in names]
+        m = (self.observed if kind == "observed" else self.sandwich)[np.ix_(idx, idx)]
+        s = np.sqrt(np.abs(np.diag(m)))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = m / np.outer(s, s)
+        c = np.clip(c, -1.0, 1.0)
+        ok = np.isfinite(np.diag(c))
+        c[np.diag_indices_from(c)] = np.where(ok, 1.0, np.nan)
+        return c
+
+
+class Problem:
+    """A record and a model family, on the exact likelihood.
+
+    Parameters
+    ----------
+    measurement : Measurement
+        The record (NaN samples are gaps: the filter skips them).
+    model : {"single", "double"}
+    overrides : dict, optional
+        Fixed parameter values (``--set``).
+    noise : NoiseSpec, optional
+    threads : int, optional
+        Threads for the gradient's evaluations (default: the CPUs available, at most 8).
+    """
+
+    def __init__(self, measurement, model="single", overrides=None, noise: NoiseSpec | None = None,
+                 threads: int | None = None):
+        self.m = measurement
+        self.model = model
+        self.overrides = dict(overrides or {})
+        self.channels = tuple(measurement.channels)
+        self.y = np.ascontiguousarray(measurement.array(), float)
+        self.fs = float(measurement.fs)
+        self.noise_spec = noise or NoiseSpec()
+        lin = assemble(model, Values(model, self.overrides))
+        self.inputs = identifiable_inputs(lin)
+        self.level_names = self._level_names()
+        self.reference = f"sensor_{self.channels[0]}"
+        self.threads = threads or max(1, min(len(os.sched_getaffinity(0)), 8))
+        self.evaluations = 0
+        self._spectra = None
+
+    # -- the model -------------------------------------------------------------------------
+    def _level_names(self):
+        names = [f"sensor_{c}" for c in self.channels] + [f"force_{i}" for i in self.inputs]
+        if self.noise_spec.drift:
+            names += [f"drift_{c}" for c in self.channels]
+        for k, _ in enumerate(self.noise_spec.red_hz):
+            names += [f"red{k}_{c}" for c in self.channels]
+        return tuple(names)
+
+    def values(self, effects=(), params=None) -> Values:
+        """Parameter values: the overrides, then ``params``."""
+        extra = tuple(r for e in resolve(effects) for r in e.params)
+        return Values(self.model, {**self.overrides, **(params or {})}, extra=extra)
+
+    def linear(self, effects=(), params=None):
+        return assemble(self.model, self.values(effects, params), resolve(effects))
+
+    def noise(self, levels: dict) -> kalman.Noise:
+        """The :class:`peterfmu.kalman.Noise` of the levels (ASDs by name; the held inputs zero)."""
+        sensor = [0.0] * 6
+        for c in self.channels:
+            sensor[OUTPUTS.index(c)] = levels[f"sensor_{c}"]
+        force = [levels.get(f"force_{i}", 0.0) for i in INPUTS]
+        drift = [0.0] * 6
+        if self.noise_spec.drift:
+            for c in self.channels:
+                drift[OUTPUTS.index(c)] = levels[f"drift_{c}"]
+        red = []
+        for k, _ in enumerate(self.noise_spec.red_hz):
+            r = [0.0] * 6
+            for c in self.channels:
+                r[OUTPUTS.index(c)] = levels[f"red{k}_{c}"]
+            red.append(tuple(r))
+        return kalman.Noise(tuple(force), tuple(sensor), self.noise_spec.offset, tuple(drift),
+                            tuple(self.noise_spec.red_hz), tuple(red))
+
+    def system(self, effects, params, levels) -> kalman.Discrete:
+        return kalman.discretize(self.linear(effects, params), self.noise(levels), self.fs, self.channels)
+
+    def evaluate(self, effects, params, levels, keep=False) -> kalman.LogLik:
+        """The log-likelihood at these values (no scale concentrated)."""
+        self.evaluations += 1
+        return kalman.loglike(self.y, self.system(effects, params, levels), keep=keep)
+
+    def profile(self, effects, params, levels) -> tuple[float, float]:
+        """(log L with the common noise scale at its optimum, that scale c on the variances)."""
+        r = self.evaluate(effects, params, levels)
+        c = r.best_scale()
+        return r.scaled(c), c
+
+    # -- start values ----------------------------------------------------------------------
+    @property
+    def spectra(self):
+        """Welch cross-spectra of the record (lines, noise starts, the error's bands)."""
+        if self._spectra is None:
+            from .spectral import cross_spectra
+            self._spectra = cross_spectra(np.nan_to_num(self.y), self.fs, self.channels, segments=self.m.segments,
+                                          scale=np.ones(len(self.channels)))
+        return self._spectra
+
+    def noise_start(self, effects=(), params=None) -> dict:
+        """Noise levels from the record's Welch auto-spectra: non-negative least squares of the model's
+        sampled spectrum (exact, aliasing included: C (z - A_d)^-1 Q_d,i (z - A_d)^-H C' per input,
+        plus the white sensor floor) against the data, relative errors, bins near the model's lines
+        left out (a line's height is its ringing, not the forcing)."""
+        sp = self.spectra
+        lin = self.linear(effects, params)
+        A, B, Cs, _ = lin.state_space()
+        T = 1.0 / self.fs
+        Ad = kalman.zoh(A, B, T)[0]
+        idx = [OUTPUTS.index(c) for c in self.channels]
+        C = Cs[idx]
+        lam, V = np.linalg.eig(Ad)
+        CV = C @ V
+        z = np.exp(2j * np.pi * sp.freqs / self.fs)
+        data = np.einsum("bii->bi", sp.P).real / (3.0 * sp.nperseg / 8.0)  # per-sample two-sided PSD
+        keep = np.ones(len(sp.freqs), bool)
+        fmodes = np.abs(np.angle(lam)) * self.fs / (2 * np.pi)
+        for f in fmodes:
+            keep &= np.abs(sp.freqs - f) > 4 * sp.df
+        cols = []
+        for name in self.inputs:
+            W = np.zeros((6, 6))
+            W[INPUTS.index(name), INPUTS.index(name)] = 0.5
+            Qi = kalman.process_noise(A, B, W, T)
+            Qm = np.linalg.solve(V, np.linalg.solve(V, Qi).conj().T)  # V^-1 Q V^-H
+            G = CV[None, :, :] / (z[:, None, None] - lam[None, None, :])   # C V (z - lam)^-1
+            cols.append(np.einsum("bcm,mn,bcn->bc", G, Qm, G.conj()).real)
+        design, names = [], []
+        for name, col in zip(self.inputs, cols):
+            design.append(col)
+            names.append(f"force_{name}")
+        for j, c in enumerate(self.channels):
+            col = np.zeros_like(data)
+            col[:, j] = self.fs / 2.0  # a one-sided ASD a: variance a^2 fs / 2 per sample, white
+            design.append(col)
+            names.append(f"sensor_{c}")
+        w = 1.0 / np.maximum(data[keep], 1e-300)
+        Amat = np.column_stack([(d[keep] * w).ravel() for d in design])
+        colscale = np.maximum(np.max(np.abs(Amat), axis=0), 1e-300)
+        coef, _ = nnls(Amat / colscale, np.ones(Amat.shape[0]), maxiter=50 * Amat.shape[1])
+        coef = coef / colscale
+        levels = {}
+        for n, cf in zip(names, coef):
+            levels[n] = math.sqrt(max(cf, 0.0))
+        # a level the spectra cannot see gets a floor well below the others of its kind
+        for kind in ("force_", "sensor_"):
+            vals = [v for n, v in levels.items() if n.startswith(kind) and v > 0]
+            for n in levels:
+                if n.startswith(kind) and not levels[n] > 0:
+                    levels[n] = 1e-3 * (min(vals) if vals else 1e-12)
+        if self.noise_spec.drift:
+            for c in self.channels:
+                j = self.channels.index(c)
+                levels[f"drift_{c}"] = 1e-3 * levels[f"sensor_{c}"] * self.fs ** 0.5
+        for k, fc in enumerate(self.noise_spec.red_hz):
+            for c in self.channels:
+                levels[f"red{k}_{c}"] = levels[f"sensor_{c}"]
+        return levels
+
+    # -- fitting ---------------------------------------------------------------------------
+    def bounds(self, effects, name):
+        row = self.values(effects).rows[name]
+        lo, hi = row.lower, row.upper
+        eps = 1e-12 * max(abs(lo), abs(hi), 1.0)
+        return (lo + eps if row.lower_open else lo, hi - eps if row.upper_open else hi)
+
+    @property
+    def lines(self):
+        """The record's lines (:func:`peterfmu.lines.find_lines` on :attr:`spectra`)."""
+        if not hasattr(self, "_lines"):
+            from .lines import find_lines
+            self._lines = find_lines(self.spectra)
+        return self._lines
+
+    def mode_hz(self, effects=(), params=None) -> np.ndarray:
+        """The model's mode frequencies as they stand in the record (folded at fs / 2) [Hz]."""
+        from .spectral import apparent_hz
+        lam = np.linalg.eigvals(self.linear(effects, params).state_space()[0])
+        return apparent_hz(lam.imag[lam.imag > 0] / (2 * np.pi), self.fs)
+
+    def line_mismatch(self, effects, params) -> float:
+        """How far the record's lines are from the model's modes: the sum of squared distances
+        [bins] of each line to the nearest mode, each capped at 3 bins (start values only)."""
+        try:
+            f = self.mode_hz(effects, params)
+        except (ParameterError, np.linalg.LinAlgError, ValueError):
+            return np.inf
+        df = self.spectra.df
+        d = np.array([np.min(np.abs(f - ln.frequency_hz)) / df for ln in self.lines] or [0.0])
+        return float(np.sum(np.minimum(d, 3.0) ** 2))
+
+    def search_ranges(self, effects, names, params=None) -> dict:
+        """Ranges the start values of ``names`` are sought in: the effects' ``search`` ranges (not for
+        readout-only effects: they move no line), 0.7-1.4 times the value for a re-estimate."""
+        effs = resolve(effects)
+        out = {k: v for e in effs if not e.readout_only for k, v in e.search.items() if k in names}
+        v0 = self.values(effects, params).values
+        for n in names:
+            if not any(n in e.fit_names() for e in effs):
+                lo, hi = self.bounds(effects, n)
+                out[n] = (max(0.7 * v0[n], lo), min(1.4 * v0[n], hi))
+        return out
+
+    def starts(self, effects, names, params=None, limit: int = 2) -> list[dict]:
+        """Start values of ``names``: the values in ``params`` (or the defaults), and where the
+        parameters move lines, up to ``limit`` points of a grid over :meth:`search_ranges` that bring
+        the model's modes closer to the record's lines, each then moved onto them (a simplex on
+        :meth:`line_mismatch`, the eigenvalues alone: no likelihood). The Welch lines only find the
+        basin; the exact likelihood decides."""
+        params = dict(params or {})
+        v0 = self.values(effects, params).values
+        first = {n: float(params.get(n, v0[n])) for n in names}
+        ranges = self.search_ranges(effects, names, params)
+        out = [first]
+        if not ranges:
+            return out
+        keys = list(ranges)
+        per = {1: 81, 2: 25}.get(len(keys), 7)
+        axes = [np.linspace(lo, hi, per) for lo, hi in ranges.values()]
+        grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(len(keys), -1).T
+        base = self.line_mismatch(effects, {**params, **first})
+        scores = np.array([self.line_mismatch(effects, {**params, **first, **dict(zip(keys, g))}) for g in grid])
+        steps = np.array([(hi - lo) / (per - 1) for lo, hi in ranges.values()])
+        picked = []
+        for i in np.argsort(scores, kind="stable"):
+            if not scores[i] < base - 0.5 or len(picked) >= limit:
+                break
+            if all(np.any(np.abs(grid[i] - grid[j]) > 2.5 * steps) for j in picked):
+                picked.append(i)
+        bounds = [self.bounds(effects, k) for k in keys]
+        for i in picked:
+            def f(u, g=grid[i]):
+                x = g + u * steps
+                if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
+                    return 1e30
+                p = {**params, **first, **dict(zip(keys, x))}
+                try:
+                    fm = self.mode_hz(effects, p)
+                except (ParameterError, np.linalg.LinAlgError, ValueError):
+                    return 1e30
+                d = np.array([np.min(np.abs(fm - ln.frequency_hz)) / self.spectra.df for ln in self.lines])
+                return float(np.sum(np.minimum(d, 3.0) ** 2))
+            r = minimize(f, np.zeros(len(keys)), method="Nelder-Mead",
+                         options={"xatol": 1e-4, "fatol": 1e-6, "maxfev": 200 * len(keys), "initial_simplex":
+                                  np.vstack([np.zeros(len(keys)), 0.5 * np.eye(len(keys))])})
+            x = grid[i] + (r.x if r.fun <= scores[i] else 0.0) * steps
+            out.append({**first, **dict(zip(keys, map(float, x)))})
+        return out
+
+    def fit(self, effects=(), names=(), params=None, levels=None, free_noise=True, maxiter=200) -> ExactFit:
+        """Maximise log L over the physical parameters ``names`` (from ``params``) and, with
+        ``free_noise``, the noise levels (from ``levels``, default :meth:`noise_start` of this model).
+
+        In two stages: the physical parameters alone with the noise held, then everything together
+        (from a start far from the optimum, the noise levels of a joint search wander off to make up
+        for a misplaced line before the line moves)."""
+        effects = tuple(effects)
+        params = dict(params or {})
+        v0 = self.values(effects, params).values
+        params = {**params, **{n: float(params.get(n, v0[n])) for n in names}}
+        levels = dict(levels or self.noise_start(effects, params))
+        n0 = self.evaluations
+        ok = True
+        if names:
+            params, levels, ll, ok = self._stage(effects, names, params, levels, [], maxiter)
+        free_levels = [n for n in self.level_names if n != self.reference] if free_noise else []
+        if free_levels or not names:
+            params, levels, ll, ok2 = self._stage(effects, names, params, levels, free_levels, maxiter)
+            ok = ok and ok2
+        _, c = self.profile(effects, params, levels)
+        levels = {k: v * math.sqrt(c) for k, v in levels.items()}
+        return ExactFit(effects, params, tuple(names), levels, float(ll), len(names) + len(free_levels),
+                        self.evaluations - n0, ok)
+
+    def _stage(self, effects, names, params, levels, free_levels, maxiter):
+        keys = list(names) + list(free_levels)
+        start = np.array([params[n] for n in names] + [math.log(levels[n]) for n in free_levels])
+        # a level may move by a factor e^20 either way from its start (the noise start is rough, but
+        # not by more; beyond it the filter's covariances over- or underflow)
+        bounds = [self.bounds(effects, n) for n in names] + [(u - 20.0, u + 20.0) for u in start[len(names):]]
+
+        def unpack(x):
+            p = {**params, **dict(zip(names, x[:len(names)]))}
+            lv = dict(levels)
+            for n, u in zip(free_levels, x[len(names):]):
+                lv[n] = math.exp(u)
+            return p, lv
+
+        def f(x):
+            if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
+                return -np.inf
+            try:
+                p, lv = unpack(x)
+                return self.profile(effects, p, lv)[0]
+            except (ParameterError, np.linalg.LinAlgError, FloatingPointError, ValueError, OverflowError):
+                return -np.inf
+
+        f0 = f(start)
+        if not np.isfinite(f0):
+            raise FitError(f"no valid model at the start of the fit of {', '.join(keys) or 'the noise'}")
+        if keys:
+            x, fx, ok = self._maximize(f, start, bounds, f0, maxiter)
+        else:
+            x, fx, ok = start, f0, True
+        p, lv = unpack(x)
+        return p, lv, fx, ok
+
+    def full_vector(self, fit: ExactFit):
+        """(names, values, bounds) of every parameter the covariance is taken in: the fitted
+        physical ones and the natural logarithm of every noise level (the reference's too: no scale
+        concentrated)."""
+        names = list(fit.names) + [f"ln_{n}" for n in self.level_names]
+        x = np.array([fit.parameters[n] for n in fit.names] + [math.log(fit.levels[n]) for n in self.level_names])
+        bounds = [self.bounds(fit.effects, n) for n in fit.names] + [(-np.inf, np.inf)] * len(self.level_names)
+        return names, x, bounds
+
+    def _at(self, fit, x, keep=False):
+        k = len(fit.names)
+        p = {**fit.parameters, **dict(zip(fit.names, x[:k]))}
+        lv = {n: math.exp(u) for n, u in zip(self.level_names, x[k:])}
+        return self.evaluate(fit.effects, p, lv, keep=keep)
+
+    def covariance(self, fit: ExactFit, sandwich: bool = True) -> "Covariance":
+        """The observed-information covariance (and the sandwich one) of every free parameter of
+        ``fit``, by central differences of log L with steps of half a standard error."""
+        names, x, bounds = self.full_vector(fit)
+
+        def f(xx):
+            if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(xx, bounds)):
+                return -np.inf
+            try:
+                return self._at(fit, xx).value
+            except (ParameterError, np.linalg.LinAlgError, FloatingPointError, ValueError, OverflowError):
+                return -np.inf
+
+        f0 = f(x)
+        h = 0.5 * self._scales(f, x, bounds, f0)
+        k = len(x)
+        held = np.zeros(k, bool)  # a physical parameter at a bound has no two-sided curvature
+        for i in range(len(fit.names)):
+            lo, hi = bounds[i]
+            if x[i] - h[i] < lo or x[i] + h[i] > hi:
+                held[i] = True
+        pts, index = [], []
+        for i in range(k):
+            for s in (+1, -1):
+                xx = x.copy()
+                xx[i] += s * h[i]
+                pts.append(xx)
+                index.append((i, i, s, s))
+        for i in range(k):
+            for j in range(i + 1, k):
+                for si, sj in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                    xx = x.copy()
+                    xx[i] += si * h[i]
+                    xx[j] += sj * h[j]
+                    pts.append(xx)
+                    index.append((i, j, si, sj))
+        vals = self._map(f, pts)
+        H = np.zeros((k, k))
+        diag = {}
+        for (i, j, si, sj), v in zip(index, vals):
+            if i == j:
+                diag[(i, si)] = v
+        for i in range(k):
+            H[i, i] = (diag[(i, 1)] + diag[(i, -1)] - 2 * f0) / h[i] ** 2
+        acc = {}
+        for (i, j, si, sj), v in zip(index, vals):
+            if i != j:
+                acc[(i, j)] = acc.get((i, j), 0.0) + si * sj * v
+        for (i, j), v in acc.items():
+            H[i, j] = H[j, i] = v / (4 * h[i] * h[j])
+        info = -H
+        free = ~held & np.isfinite(np.diag(info)) & (np.diag(info) > 0)
+        cov = np.full((k, k), np.nan)
+        unconstrained = []
+        if free.any():
+            sub = info[np.ix_(free, free)]
+            try:
+                c = np.linalg.inv(sub)
+            except np.linalg.LinAlgError:
+                c = np.linalg.pinv(sub)
+            cov[np.ix_(free, free)] = c
+        sw = None
+        if sandwich and free.any():
+            sw = np.full((k, k), np.nan)
+            idx = np.flatnonzero(free)
+            scores = []
+            for i in idx:
+                r = []
+                for s in (+1, -1):
+                    xx = x.copy()
+                    xx[i] += s * h[i]
+                    r.append(xx)
+                tp, tm = self._map(lambda xx: self._at(fit, xx, keep=True).terms, r)
+                scores.append((tp - tm) / (2 * h[i]))
+            g = np.array(scores).T  # (N, free)
+            block = 64
+            nb = len(g) // block
+            gb = g[:nb * block].reshape(nb, block, -1).sum(axis=1)
+            rest = g[nb * block:].sum(axis=0, keepdims=True)
+            J = gb.T @ gb + rest.T @ rest
+            Hi = cov[np.ix_(free, free)]
+            sw[np.ix_(free, free)] = Hi @ J @ Hi
+        for i, n in enumerate(names):
+            if i < len(fit.names):
+                lo, hi = bounds[i]
+                if free[i] and np.isfinite(hi - lo) and np.sqrt(cov[i, i]) > (hi - lo):
+                    unconstrained.append(n)
+                elif not free[i] and not held[i]:
+                    unconstrained.append(n)
+        return Covariance(tuple(names), x, cov, sw, tuple(names[i] for i in np.flatnonzero(held)),
+                          tuple(unconstrained))
+
+    def _map(self, f, points):
+        if self.threads > 1 and len(points) > 1:
+            with ThreadPoolExecutor(self.threads) as ex:
+                return list(ex.map(f, points))
+        return [f(x) for x in points]
+
+    def _scales(self, f, x, bounds, f0):
+        """Each parameter's standard error from a probe of the curvature along its axis, the
+        optimizer's units: the step is grown or shrunk until it moves log L by 0.1 to 10 units."""
+        h = np.where(np.abs(x) > 0, 1e-4 * np.abs(x), 1e-6)
+        h = np.array([min(0.1 * (hi - lo), hh) if np.isfinite(hi - lo) else hh for hh, (lo, hi) in zip(h, bounds)])
+        out = np.full(len(x), np.nan)
+        todo = np.ones(len(x), bool)
+        for _ in range(8):
+            idx = np.flatnonzero(todo)
+            pts = []
+            for i in idx:
+                for s in (+1, -1):
+                    xx = x.copy()
+                    xx[i] += s * h[i]
+                    pts.append(xx)
+            vals = np.array(self._map(f, pts)).reshape(len(idx), 2)
+            for i, (a, b) in zip(idx, vals):
+                move = np.nanmax(np.abs(np.array([a, b]) - f0)) if np.isfinite([a, b]).any() else np.inf
+                curv = -(a + b - 2 * f0) / h[i] ** 2
+                if 0.1 <= move <= 10 and np.isfinite(curv) and curv > 0:
+                    out[i], todo[i] = 1.0 / math.sqrt(curv), False
+                elif move > 10 or not np.isfinite(move):
+                    h[i] /= 10.0
+                else:
+                    h[i] *= 10.0
+            if not todo.any():
+                break
+        return np.where(np.isfinite(out), out, h)
+
+    def _maximize(self, f, x0, bounds, f0, maxiter):
+        scale = self._scales(f, x0, bounds, f0)
+        ub = [((lo - x) / s if np.isfinite(lo) else None, (hi - x) / s if np.isfinite(hi) else None)
+              for x, s, (lo, hi) in zip(x0, scale, bounds)]
+        h = 1e-3
+        best = {"u": np.zeros(len(x0)), "f": f0}
+
+        def fg(u):
+            x = x0 + u * scale
+            pts = [x]
+            for i in range(len(x)):
+                for s in (+1, -1):
+                    uu = u.copy()
+                    uu[i] += s * h
+                    pts.append(x0 + uu * scale)
+            vals = np.array(self._map(f, pts))
+            fx = vals[0]
+            if not np.isfinite(fx):
+                return 1e300, np.zeros(len(u))
+            if fx > best["f"]:
+                best.update(u=u.copy(), f=fx)
+            pair = vals[1:].reshape(len(x), 2)
+            g = np.where(np.isfinite(pair).all(axis=1), (pair[:, 0] - pair[:, 1]) / (2 * h),
+                         np.where(np.isfinite(pair[:, 0]), (pair[:, 0] - fx) / h, (fx - pair[:, 1]) / h))
+            return -fx, -g
+
+        res = minimize(fg, np.zeros(len(x0)), jac=True, method="L-BFGS-B", bounds=ub,
+                       options={"maxiter": maxiter, "ftol": 1e-12, "gtol": 1e-4, "maxls": 30})
+        u = best["u"]
+        return x0 + u * scale, best["f"], bool(res.success)

@@ -1,0 +1,454 @@
+"""The exact Gaussian likelihood of a record under the linear model (Kalman filter).
+
+The record is the discrete-time state-space model sampled at ``fs``::
+
+    x_{k+1} = A_d x_k + w_k,    y_k = C x_k + D beta + v_k,
+
+with ``A_d = expm(A T)`` of the assembled model (every effect, both conventions, single and double
+pendulum), ``w_k`` the exact effect over one sample of white forces and torques on the six physical
+inputs (through B, so modes that share a force are correlated), and ``v_k`` white sensor noise per
+channel. The state may carry readout-noise states as well:
+
+* ``offset``: a constant per channel (diffuse: its value is unknown), a term of the readout;
+* ``drift``: a random walk per channel, in place of the constant (its start is the offset);
+* ``red``: Ornstein-Uhlenbeck readout noise per channel at a few corner frequencies (a sum of them
+  makes a 1/f-like spectrum), started in its stationary distribution.
+
+The pendulum's own initial state (a ringing start) is unknown: it is diffuse, with the flat prior
+defined in the physical coordinates ``x = (q, q')`` [rad, m, rad/s, m/s] (and the channels' units
+for the offsets and drifts), the same for every model of a pendulum, so that a likelihood ratio
+between two models carries no log-determinant of a basis. The log-likelihood is de Jong's diffuse
+likelihood (de Jong 1991, "The diffuse Kalman filter", Ann. Statist. 19, 1073), the density of the
+record integrated over the diffuse part of the start::
+
+    log L = -1/2 [ (M - d) log 2 pi + sum_k log det F_k + sum_k v_k' F_k^-1 v_k
+                   - s' S^-1 s + log det S ],
+
+M the number of finite samples, d the diffuse dimension, ``S = sum E_k' F_k^-1 E_k`` and
+``s = sum E_k' F_k^-1 v_k`` with ``E_k = C A_k + D`` the innovations' response to beta (the start
+``x_0 = X0 beta`` and the offsets ``D beta``). A NaN
+sample (a gap, or a channel missing at that time) is skipped: no update, the prediction goes on.
+
+Two implementations: :func:`loglike_reference`, plain numpy, the augmented filter throughout (the
+tests' reference, checked against the dense Gaussian density of short records), and the C loop
+(``native/kalman.c``, :func:`loglike`), which collapses the diffuse part once the start is
+determined and switches to the steady-state gain once the covariance has converged to the
+solution of the Riccati equation (found by doubling, :func:`riccati`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .model import INPUTS, OUTPUTS
+from .statespace import zoh
+
+
+@dataclass(frozen=True)
+class Noise:
+    """The noise model of a record.
+
+    Attributes
+    ----------
+    force_asd : tuple of 6 float
+        One-sided amplitude spectral density of white forces [N/sqrt(Hz)] on ``F_x, F_y, F_z`` and
+        torques [N m/sqrt(Hz)] on ``tau_x, tau_y, tau_z`` (:data:`peterfmu.model.INPUTS`).
+    sensor_asd : tuple of 6 float
+        White readout noise per channel of :data:`peterfmu.model.OUTPUTS` [m/sqrt(Hz), rad/sqrt(Hz)];
+        a standard deviation ``asd sqrt(fs / 2)`` per sample.
+    offset : bool
+        A constant of unknown value in every channel (diffuse).
+    drift_asd : tuple of 6 float
+        Random-walk drift per channel: the one-sided ASD of its rate [unit/s/sqrt(Hz)]; 0: none.
+        A channel with a drift has no separate offset (the walk's start is it).
+    red_hz : tuple of float
+        Corner frequencies [Hz] of the Ornstein-Uhlenbeck readout-noise states.
+    red_asd : tuple of tuples
+        Per corner, per channel, the one-sided ASD below the corner [unit/sqrt(Hz)]:
+        PSD(f) = red_asd^2 / (1 + (f / red_hz)^2).
+    """
+
+    force_asd: tuple = (3e-10, 3e-10, 3e-9, 1e-13, 1e-13, 1e-13)
+    sensor_asd: tuple = (1e-9, 1e-9, 1e-9, 1e-8, 1e-8, 1e-8)
+    offset: bool = True
+    drift_asd: tuple = (0.0,) * 6
+    red_hz: tuple = ()
+    red_asd: tuple = ()
+
+
+@dataclass
+class Discrete:
+    """The sampled model the filter runs on.
+
+    Attributes
+    ----------
+    A : ndarray (n, n)
+        Transition over one sample.
+    Q : ndarray (n, n)
+        Covariance of the state increment over one sample.
+    C : ndarray (p, n)
+        Readout of the record's channels.
+    R : ndarray (p,)
+        Variance of each channel's white noise per sample.
+    X0 : ndarray (n, d)
+        The state's response to the diffuse vector beta at the start: the first ``d1`` columns are
+        columns of the identity (the physical states, the drifts), the others zero.
+    D : ndarray (p, d)
+        The readout's response to beta: zero in the first ``d1`` columns, one column per channel
+        offset after them.
+    d1 : int
+        How many of beta's components are the state's start (the rest: offsets).
+    P0 : ndarray (n, n)
+        Covariance of the start's non-diffuse part (the red-noise states' stationary one).
+    channels : tuple of str
+    states : tuple of str
+        Names of the state's components.
+    """
+
+    A: np.ndarray
+    Q: np.ndarray
+    C: np.ndarray
+    R: np.ndarray
+    X0: np.ndarray
+    D: np.ndarray
+    d1: int
+    P0: np.ndarray
+    channels: tuple
+    states: tuple = field(default_factory=tuple)
+    n_physical: int = 0
+
+
+def _phi1(z):
+    """(e^z - 1) / z for complex z, accurate near 0 (its Taylor series where |z| < 0.5)."""
+    z = np.asarray(z, complex)
+    out = np.empty_like(z)
+    small = np.abs(z) < 0.5
+    zs = z[small]
+    term = np.ones_like(zs)
+    acc = np.ones_like(zs)
+    for k in range(2, 20):
+        term = term * zs / k
+        acc = acc + term
+    out[small] = acc
+    zb = z[~small]
+    out[~small] = np.expm1(zb) / zb
+    return out
+
+
+def process_noise(A, G, W, T):
+    """Covariance of the state increment over ``T`` [s] driven by white noise of two-sided PSD ``W``
+    entering by ``G``: Q_d = int_0^T e^{A s} G W G' e^{A' s} ds, in closed form in the eigenbasis of A
+    (A = V diag(lam) V^-1): Q_d = V [M_ij T phi1((lam_i + conj lam_j) T)] V^H, M = V^-1 G W G' V^-H.
+    No exponential of a large augmented matrix: near a slow, undamped mode that loses digits.
+    Falls back to Van Loan's exponential where A has no well-conditioned eigenbasis."""
+    lam, V = np.linalg.eig(A)
+    if np.linalg.cond(V) > 1e8:
+        from .synth import process_noise as van_loan
+        return van_loan(A, G, W, T)
+    Gt = np.linalg.solve(V, G)
+    M = Gt @ W @ Gt.conj().T
+    Qm = M * (T * _phi1((lam[:, None] + lam[None, :].conj()) * T))
+    Q = (V @ Qm @ V.conj().T).real
+    return 0.5 * (Q + Q.T)
+
+
+def discretize(lin, noise: Noise, fs: float, channels=OUTPUTS) -> Discrete:
+    """The sampled model of ``lin`` (:class:`peterfmu.model.LinearModel`) under ``noise``, for a record
+    of ``channels`` at ``fs`` [Hz]."""
+    from scipy.linalg import block_diag
+    T = 1.0 / fs
+    A, B, Cs, _ = lin.state_space()
+    nx = A.shape[0]
+    idx = [OUTPUTS.index(c) for c in channels]
+    p = len(idx)
+    Ad, _ = zoh(A, B, T)
+    W = np.diag(np.asarray(noise.force_asd, float) ** 2 / 2.0)  # two-sided PSD of the forces
+    Qp = process_noise(A, B, W, T)
+    names = [f"{c}" for c in lin.coordinates] + [f"{c}_dot" for c in lin.coordinates]
+    blocks_A, blocks_Q, cols_C, start, p0 = [Ad], [Qp], [Cs[idx]], [True] * nx, [0.0] * nx
+    offsets = []
+    drift = np.asarray(noise.drift_asd, float)[idx]
+    for j, c in enumerate(channels):
+        if drift[j] > 0:  # random walk: increment variance a^2 T / 2 (two-sided PSD a^2 / 2 of its rate)
+            blocks_A.append(np.ones((1, 1)))
+            blocks_Q.append(np.full((1, 1), drift[j] ** 2 * T / 2.0))
+            cols_C.append(np.eye(p)[:, [j]])
+            start.append(True)
+            p0.append(0.0)
+            names.append(f"drift_{c}")
+        elif noise.offset:
+            offsets.append(j)
+    for fc, asds in zip(noise.red_hz, noise.red_asd):
+        wc = 2.0 * math.pi * fc
+        a = math.exp(-wc * T)
+        for j, c in enumerate(channels):
+            level = float(np.asarray(asds, float)[idx][j])
+            if level <= 0:
+                continue
+            stat = level ** 2 * wc / 4.0  # q / (2 wc) with q = level^2 wc^2 / 2, the drive's two-sided PSD
+            blocks_A.append(np.full((1, 1), a))
+            blocks_Q.append(np.full((1, 1), stat * (1.0 - a * a)))
+            cols_C.append(np.eye(p)[:, [j]])
+            start.append(False)
+            p0.append(stat)
+            names.append(f"red_{c}_{fc:g}Hz")
+    Afull = block_diag(*blocks_A)
+    n = Afull.shape[0]
+    d1 = int(np.sum(start))
+    X0 = np.zeros((n, d1 + len(offsets)))
+    X0[np.flatnonzero(start), np.arange(d1)] = 1.0
+    D = np.zeros((p, d1 + len(offsets)))
+    D[offsets, d1 + np.arange(len(offsets))] = 1.0
+    R = np.asarray(noise.sensor_asd, float)[idx] ** 2 * fs / 2.0
+    return Discrete(Afull, block_diag(*blocks_Q), np.hstack(cols_C), R, X0, D, d1, np.diag(p0), tuple(channels),
+                    tuple(names), nx)
+
+
+@dataclass
+class LogLik:
+    """The diffuse log-likelihood of a record and what it is made of.
+
+    Attributes
+    ----------
+    value : float
+        log L (see the module docstring).
+    n_obs : int
+        Finite samples M (all channels counted).
+    n_diffuse : int
+        Diffuse dimension d.
+    quadratic : float
+        sum v' F^-1 v - s' S^-1 s (the part a common noise scale multiplies by its inverse).
+    logdet : float
+        sum log det F_k + log det S.
+    innovations : ndarray (N, p) or None
+        Each channel's innovation over its own standard deviation, v_kc / sqrt(F_k,cc) (white with
+        unit variance under the model), NaN where a sample is missing and while the start is not yet
+        determined (the C loop: until it is folded in; the reference: while S is singular, after
+        which it gives the innovation with beta at its estimate from the samples before).
+    terms : ndarray (N,) or None
+        Each sample's -1/2 (log det F_k + v_k' F_k^-1 v_k) (no diffuse part, no 2 pi; NaN where the
+        innovations are).
+    """
+
+    value: float
+    n_obs: int
+    n_diffuse: int
+    quadratic: float
+    logdet: float
+    innovations: np.ndarray | None = None
+    terms: np.ndarray | None = None
+    fold_at: int = -1
+    """Sample after which the start was folded into the state (-1: the reference, which never does)."""
+    steady_at: int = -1
+    """Sample from which the steady-state gain ran (-1: never)."""
+    offsets: np.ndarray | None = None
+    """The offsets' posterior mean [channel units] (the components of beta after ``d1``)."""
+
+    def scaled(self, c: float) -> float:
+        """log L with every noise covariance (Q, R, P0) multiplied by ``c``: the filter's gains are
+        unchanged, so log L(c) = -1/2 [(M - d)(log 2 pi + log c) + logdet + quadratic / c]."""
+        m = self.n_obs - self.n_diffuse
+        return -0.5 * (m * (math.log(2 * math.pi) + math.log(c)) + self.logdet + self.quadratic / c)
+
+    def best_scale(self) -> float:
+        """The common noise scale c that maximises :meth:`scaled`: quadratic / (M - d)."""
+        return self.quadratic / (self.n_obs - self.n_diffuse)
+
+
+def _finish(n_obs, d, logdet_f, quad, s, S, innovations=None, terms=None, d1=0) -> LogLik:
+    """log L from the filter's sums (the diffuse part's s' S^-1 s and log det S with an equilibrated
+    Cholesky factor: S's entries span the physical units' squares)."""
+    if d:
+        sc = np.sqrt(np.diag(S))
+        if not np.all(sc > 0):
+            raise np.linalg.LinAlgError("the record does not determine the start: some direction of the "
+                                        "initial state is never seen")
+        Ss = S / np.outer(sc, sc)
+        L = np.linalg.cholesky(Ss)
+        u = np.linalg.solve(L, s / sc)
+        quad = quad - float(u @ u)
+        logdet_s = 2.0 * float(np.sum(np.log(np.diag(L)))) + 2.0 * float(np.sum(np.log(sc)))
+        beta = np.linalg.solve(L.T, u) / sc
+    else:
+        logdet_s = 0.0
+        beta = np.zeros(0)
+    logdet = logdet_f + logdet_s
+    m = n_obs - d
+    value = -0.5 * (m * math.log(2 * math.pi) + logdet + quad)
+    return LogLik(value, n_obs, d, quad, logdet, innovations, terms, offsets=beta[d1:])
+
+
+def loglike_reference(y, sys: Discrete, keep: bool = False) -> LogLik:
+    """log L of ``y`` (N, p; NaN: missing) by the augmented (diffuse) Kalman filter throughout, in plain
+    numpy (de Jong 1991): the reference of the tests and of :func:`loglike`.
+
+    Parameters
+    ----------
+    y : ndarray (N, p)
+        The record in the channels of ``sys`` [m, rad].
+    sys : Discrete
+    keep : bool
+        Also return the standardized innovations and per-sample terms.
+    """
+    y = np.asarray(y, float)
+    N, p = y.shape
+    A, Q, C = sys.A, sys.Q, sys.C
+    n, d = sys.X0.shape
+    a = np.zeros(n)
+    Am = sys.X0.astype(float).copy()
+    P = sys.P0.astype(float).copy()
+    S = np.zeros((d, d))
+    s = np.zeros(d)
+    quad = logdet = 0.0
+    n_obs = 0
+    innov = np.full((N, p), np.nan) if keep else None
+    terms = np.zeros(N) if keep else None
+    for k in range(N):
+        obs = np.isfinite(y[k])
+        if obs.any():
+            Ck = C[obs]
+            v = y[k, obs] - Ck @ a
+            E = Ck @ Am + sys.D[obs]
+            F = Ck @ P @ Ck.T + np.diag(sys.R[obs])
+            L = np.linalg.cholesky(F)
+            lv = np.linalg.solve(L, v)
+            lE = np.linalg.solve(L, E)
+            ld = 2.0 * float(np.sum(np.log(np.diag(L))))
+            logdet += ld
+            quad += float(lv @ lv)
+            n_obs += int(obs.sum())
+            if keep and d == 0:
+                innov[k, obs] = v / np.sqrt(np.diag(F))
+                terms[k] = -0.5 * (ld + float(lv @ lv))
+            elif keep:  # the proper innovation: with beta at its estimate from the samples before
+                sc = np.sqrt(np.diag(S))
+                if np.all(sc > 0) and np.linalg.cond(S / np.outer(sc, sc)) < 1e8:
+                    Si = np.linalg.inv(S / np.outer(sc, sc)) / np.outer(sc, sc)
+                    ve = v - E @ (Si @ s)
+                    Fe = F + E @ Si @ E.T
+                    innov[k, obs] = ve / np.sqrt(np.diag(Fe))
+                    le = np.linalg.solve(np.linalg.cholesky(Fe), ve)
+                    terms[k] = -0.5 * (2.0 * float(np.sum(np.log(np.diag(np.linalg.cholesky(Fe))))) + float(le @ le))
+                else:
+                    terms[k] = np.nan
+            s += lE.T @ lv
+            S += lE.T @ lE
+            Kf = np.linalg.solve(L.T, np.linalg.solve(L, Ck @ P)).T  # P C' F^-1
+            a = a + Kf @ v
+            Am = Am - Kf @ E
+            P = P - Kf @ Ck @ P
+        a = A @ a
+        Am = A @ Am
+        P = A @ P @ A.T + Q
+        P = 0.5 * (P + P.T)
+    return _finish(n_obs, d, logdet, quad, s, S, innov, terms, sys.d1)
+
+
+def riccati(A, Q, C, R, tol: float = 1e-14, max_iter: int = 200):
+    """The predicted-state covariance P of the steady-state Kalman filter, the stabilizing solution of
+    P = A P A' - A P C' (C P C' + R)^-1 C P A' + Q, by the structured doubling algorithm (Chu, Fan
+    & Lin 2005, SDA-1 on the dual control problem): k iterations are 2^k steps of the Riccati
+    recursion, so a pole 1e-6 inside the unit circle (a slow, undamped torsion at 25 Hz) costs ~25
+    iterations; scipy's ``solve_discrete_are`` refuses such poles.
+
+    Parameters
+    ----------
+    A, Q : ndarray (n, n)
+    C : ndarray (p, n)
+    R : ndarray (p,) or (p, p)
+    """
+    R = np.diag(R) if np.ndim(R) == 1 else np.asarray(R)
+    n = A.shape[0]
+    Ak = A.T.copy()
+    Gk = C.T @ np.linalg.solve(R, C)
+    Hk = Q.copy()
+    eye = np.eye(n)
+    for _ in range(max_iter):
+        W = eye + Gk @ Hk
+        WiA = np.linalg.solve(W, Ak)        # W^-1 A_k
+        WiG = np.linalg.solve(W, Gk)        # W^-1 G_k
+        H_new = Hk + Ak.T @ Hk @ WiA        # H + A' H W^-1 A  (H W^-1 = ... symmetric form below)
+        G_new = Gk + Ak @ WiG @ Ak.T
+        Ak = Ak @ WiA
+        H_new = 0.5 * (H_new + H_new.T)
+        G_new = 0.5 * (G_new + G_new.T)
+        change = np.max(np.abs(H_new - Hk)) / max(np.max(np.abs(H_new)), 1e-300)
+        Hk, Gk = H_new, G_new
+        if change < tol:
+            break
+    return Hk
+
+
+STEADY_TOL = 1e-9
+"""The filter takes the steady-state gain once every entry of its covariance P is within this
+fraction of sqrt(Pinf_ii Pinf_jj) of the Riccati solution's (the log-likelihood's change from it is
+below 1e-9 of a unit on a day at 25 Hz; tested against the reference)."""
+FOLD_PIVOT = 1e-4
+"""The start is folded into the state once the smallest pivot of its equilibrated Cholesky factor
+exceeds this (a condition number below ~1e8)."""
+
+
+def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik:
+    """log L of ``y`` (N, p; NaN: missing) under ``sys``, by the C loop (``native/kalman.c``): the
+    augmented filter until the start is determined, then the ordinary one, then the steady-state
+    gain of :func:`riccati`; :func:`loglike_reference` where the library is not available.
+
+    Parameters
+    ----------
+    y : ndarray (N, p)
+        The record in the channels of ``sys`` [m, rad].
+    sys : Discrete
+    keep : bool
+        Also return the standardized innovations and per-sample terms (with the offsets at zero:
+        see :func:`innovations` for those with the offsets estimated).
+    steady : bool
+        Use the steady-state gain once converged (False: the covariance recursion throughout).
+    """
+    from . import fastlik
+    f = fastlik.kalman()
+    if f is None:
+        return loglike_reference(y, sys, keep)
+    y = np.ascontiguousarray(y, float)
+    N, p = y.shape
+    n, d = sys.X0.shape
+    arrs = [np.ascontiguousarray(a, float) for a in (sys.A, sys.Q, sys.C, sys.R, sys.X0, sys.D, sys.P0)]
+    pinf = np.ascontiguousarray(riccati(sys.A, sys.Q, sys.C, sys.R), float) if steady else None
+    out = np.zeros(5)
+    beta = np.zeros(max(d - sys.d1, 1))
+    innov = np.empty((N, p)) if keep else None
+    terms = np.empty(N) if keep else None
+    status = f(N, p, n, d, sys.d1, y.ctypes.data, *(a.ctypes.data for a in arrs),
+               None if pinf is None else pinf.ctypes.data, STEADY_TOL, FOLD_PIVOT, out.ctypes.data,
+               beta.ctypes.data, None if innov is None else innov.ctypes.data,
+               None if terms is None else terms.ctypes.data)
+    if status == N + 1:
+        raise np.linalg.LinAlgError("the record does not determine the start: some direction of the initial "
+                                    "state or an offset is never seen")
+    if status > 0:
+        raise np.linalg.LinAlgError(f"innovation covariance not positive definite at sample {status - 1}")
+    if status < 0:
+        raise np.linalg.LinAlgError(f"the filter cannot run on this model ({p} channels, {d} diffuse "
+                                    "components: at most 64 and 256)")
+    m = int(out[2])
+    return LogLik(-0.5 * ((m - d) * math.log(2 * math.pi) + out[0] + out[1]), m, d, float(out[1]), float(out[0]),
+                  innov, terms, int(out[3]), int(out[4]), beta[:d - sys.d1].copy())
+
+
+def without_offsets(sys: Discrete) -> Discrete:
+    """``sys`` with its offsets known (removed from beta): for a record from which they were
+    subtracted."""
+    from dataclasses import replace
+    return replace(sys, X0=sys.X0[:, :sys.d1], D=sys.D[:, :sys.d1])
+
+
+def innovations(y, sys: Discrete) -> tuple[np.ndarray, np.ndarray, LogLik]:
+    """Each channel's normalised innovations (N, p) with the offsets at their estimate (the record
+    less them, run again), the offsets (p,) and the first run's :class:`LogLik`."""
+    first = loglike(y, sys)
+    off = np.zeros(sys.C.shape[0])
+    if sys.D.shape[1] > sys.d1:
+        off = sys.D[:, sys.d1:] @ first.offsets
+    second = loglike(np.asarray(y, float) - off, without_offsets(sys), keep=True)
+    return second.innovations, off, first

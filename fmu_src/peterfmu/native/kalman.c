@@ -1,0 +1,458 @@
+/* The exact (diffuse) Gaussian log-likelihood of a record by the Kalman filter: the loop over
+ * samples of peterfmu.kalman.loglike. Its Python twin, the reference, is
+ * peterfmu.kalman.loglike_reference (the augmented filter throughout, in numpy).
+ *
+ * x_{k+1} = A x_k + w_k (cov Q), y_k = C x_k + D beta + v_k (cov diag R), x_0 = X0 beta + xi,
+ * xi ~ N(0, P0), beta diffuse (de Jong 1991). The first d1 columns of beta are the state's start
+ * (X0's columns, D's zero), the other d - d1 constants in the readout (offsets: D's columns).
+ * Phases:
+ *   1. augmented: the filter carries a (n) and Am (n x d), the state's mean and its response to
+ *      beta, and sums S = sum E' F^-1 E, s = sum E' F^-1 v (E = C Am + D);
+ *   2. the start folded in, once its block of S is well conditioned: its posterior given the
+ *      offsets (a Schur complement) goes into the state, the offsets stay augmented;
+ *   3. steady state, once P is within tol of the Riccati solution Pinf: constant gain, no covariance
+ *      update; the offsets' response Am follows the constant-gain recursion until it has settled
+ *      (then E is constant too). A sample with a missing channel returns to phase 2 from Pinf.
+ * At the end the offsets are folded in the same way. All matrices row-major. A NaN in y is a
+ * missing sample of that channel: no update from it.
+ *
+ * Returns 0, or k + 1 when the innovation covariance of sample k is not positive definite, or
+ * N + 1 when the record does not determine beta, or -1 on bad sizes or no memory.
+ * out: [log det (sum log det F_k + log det S), quadratic (sum v' F^-1 v - s' S^-1 s), finite
+ * samples, sample of the fold (-1: none), sample of the steady state (-1: none)]; beta_out: the
+ * offsets' posterior mean (d - d1); innov (N x p, may be NULL): each channel's innovation over its
+ * own standard deviation, v_kc / sqrt(F_k,cc) (NaN where missing, and before the start is folded
+ * in); terms (N, may be NULL): each sample's -1/2 (log det F_k + v_k' F_k^-1 v_k) (NaN likewise).
+ */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* lower Cholesky factor of the m x m matrix a (in place, lower triangle); 0 if not positive definite */
+static int chol(double *a, int m)
+{
+    for (int j = 0; j < m; j++) {
+        double s = a[j * m + j];
+        for (int k = 0; k < j; k++) s -= a[j * m + k] * a[j * m + k];
+        if (!(s > 0.0)) return 0;
+        double l = sqrt(s);
+        a[j * m + j] = l;
+        for (int i = j + 1; i < m; i++) {
+            double t = a[i * m + j];
+            for (int k = 0; k < j; k++) t -= a[i * m + k] * a[j * m + k];
+            a[i * m + j] = t / l;
+        }
+    }
+    return 1;
+}
+
+/* solve L x = b in place (b of length m, stride 1) */
+static void fsub(const double *L, int m, double *b)
+{
+    for (int i = 0; i < m; i++) {
+        double t = b[i];
+        for (int k = 0; k < i; k++) t -= L[i * m + k] * b[k];
+        b[i] = t / L[i * m + i];
+    }
+}
+
+/* solve L' x = b in place */
+static void bsub(const double *L, int m, double *b)
+{
+    for (int i = m - 1; i >= 0; i--) {
+        double t = b[i];
+        for (int k = i + 1; k < m; k++) t -= L[k * m + i] * b[k];
+        b[i] = t / L[i * m + i];
+    }
+}
+
+/* c (r x q) = a (r x m) b (m x q) */
+static void mm(const double *a, const double *b, double *c, int r, int m, int q)
+{
+    for (int i = 0; i < r; i++) {
+        double *ci = c + (size_t)i * q;
+        for (int j = 0; j < q; j++) ci[j] = 0.0;
+        for (int k = 0; k < m; k++) {
+            double aik = a[(size_t)i * m + k];
+            if (aik == 0.0) continue;
+            const double *bk = b + (size_t)k * q;
+            for (int j = 0; j < q; j++) ci[j] += aik * bk[j];
+        }
+    }
+}
+
+
+/* fold the diffuse columns [lo, mid) in, given the columns [mid, hi) (their posterior for fixed
+ * others, a Schur complement of S): returns 0 if that block of S is not well conditioned (smallest
+ * pivot of its equilibrated Cholesky factor below minpiv), else 1 with a, Am's columns [mid, hi),
+ * P, S, s and the sums updated. work: (hi + n + 2) * hi doubles. With beta, the block's posterior
+ * mean when it is the last (mid == hi). */
+static int fold(int n, int d, int lo, int mid, int hi, double *S, double *s, double *a, double *Am,
+                double *P, double *logdet, double *quad, double minpiv, double *work, double *beta)
+{
+    int b = mid - lo, r = hi - mid;
+    double *Ls = work, *sc = Ls + b * b, *u = sc + b, *W = u + b, *Z = W + (size_t)b * (r > 0 ? r : 1);
+    for (int i = 0; i < b; i++) {
+        double t = S[(lo + i) * d + lo + i];
+        if (!(t > 0.0)) return 0;
+        sc[i] = sqrt(t);
+    }
+    for (int i = 0; i < b; i++)
+        for (int j = 0; j < b; j++) Ls[i * b + j] = S[(lo + i) * d + lo + j] / (sc[i] * sc[j]);
+    if (!chol(Ls, b)) return 0;
+    for (int i = 0; i < b; i++)
+        if (Ls[i * b + i] < minpiv) return 0;
+    double uu = 0.0, ld = 0.0;
+    for (int i = 0; i < b; i++) u[i] = s[lo + i] / sc[i];
+    fsub(Ls, b, u);
+    for (int i = 0; i < b; i++) {
+        uu += u[i] * u[i];
+        ld += 2.0 * log(Ls[i * b + i]) + 2.0 * log(sc[i]);
+    }
+    *quad -= uu;
+    *logdet += ld;
+    /* W = Ls^-1 D^-1 S[block, rest] (b x r), column by column */
+    for (int c = 0; c < r; c++) {
+        double col[256];
+        for (int i = 0; i < b; i++) col[i] = S[(lo + i) * d + mid + c] / sc[i];
+        fsub(Ls, b, col);
+        for (int i = 0; i < b; i++) W[i * r + c] = col[i];
+    }
+    /* the rest: S_rr -= W'W, s_r -= W'u */
+    for (int i = 0; i < r; i++) {
+        double t = 0.0;
+        for (int k = 0; k < b; k++) t += W[k * r + i] * u[k];
+        s[mid + i] -= t;
+        for (int j = 0; j < r; j++) {
+            double v = 0.0;
+            for (int k = 0; k < b; k++) v += W[k * r + i] * W[k * r + j];
+            S[(mid + i) * d + mid + j] -= v;
+        }
+    }
+    /* Z = Am[:, block] D^-1 Ls^-T (n x b): a += Z u, Am[:, rest] -= Z W, P += Z Z' */
+    for (int i = 0; i < n; i++) {
+        double *z = Z + (size_t)i * b;
+        for (int j = 0; j < b; j++) z[j] = Am[(size_t)i * d + lo + j] / sc[j];
+        fsub(Ls, b, z);
+        double t = 0.0;
+        for (int j = 0; j < b; j++) t += z[j] * u[j];
+        a[i] += t;
+        for (int c = 0; c < r; c++) {
+            double v = 0.0;
+            for (int j = 0; j < b; j++) v += z[j] * W[j * r + c];
+            Am[(size_t)i * d + mid + c] -= v;
+        }
+    }
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j <= i; j++) {
+            double t = 0.0;
+            for (int k = 0; k < b; k++) t += Z[(size_t)i * b + k] * Z[(size_t)j * b + k];
+            P[i * n + j] += t;
+            if (j != i) P[j * n + i] += t;
+        }
+    if (beta && r == 0) {
+        bsub(Ls, b, u);
+        for (int i = 0; i < b; i++) beta[i] = u[i] / sc[i];
+    }
+    return 1;
+}
+
+/* the steady gain: Linf = chol(C Pinf C' + R), AG = A Pinf C' Linf^-T; 0 if not positive definite */
+static int steady_gain(int n, int p, const double *A, const double *C, const double *R, const double *Pinf,
+                       double *G, double *Linf, double *AG, double *ld, double *sdinf)
+{
+    for (int i = 0; i < n; i++)
+        for (int r = 0; r < p; r++) {
+            double t = 0.0;
+            for (int j = 0; j < n; j++) t += Pinf[(size_t)i * n + j] * C[(size_t)r * n + j];
+            G[(size_t)i * p + r] = t;
+        }
+    for (int r = 0; r < p; r++)
+        for (int c = 0; c <= r; c++) {
+            double t = (r == c) ? R[r] : 0.0;
+            for (int i = 0; i < n; i++) t += 0.5 * (C[(size_t)r * n + i] * G[(size_t)i * p + c]
+                                                    + C[(size_t)c * n + i] * G[(size_t)i * p + r]);
+            Linf[r * p + c] = Linf[c * p + r] = t;
+        }
+    for (int r = 0; r < p; r++) sdinf[r] = sqrt(Linf[r * p + r]);
+    if (!chol(Linf, p)) return 0;
+    *ld = 0.0;
+    for (int r = 0; r < p; r++) *ld += 2.0 * log(Linf[r * p + r]);
+    for (int i = 0; i < n; i++) fsub(Linf, p, G + (size_t)i * p);
+    mm(A, G, AG, n, n, p);
+    return 1;
+}
+
+/* S[lo:, lo:] += E'E and s[lo:] += E'l for E (m x c, row stride c) */
+static void accumulate(int d, int lo, int m, int c, const double *E, const double *l, double *S, double *s)
+{
+    for (int i = 0; i < c; i++) {
+        double t = 0.0;
+        for (int r = 0; r < m; r++) t += E[(size_t)r * c + i] * l[r];
+        s[lo + i] += t;
+        for (int j = 0; j <= i; j++) {
+            double u = 0.0;
+            for (int r = 0; r < m; r++) u += E[(size_t)r * c + i] * E[(size_t)r * c + j];
+            S[(lo + i) * d + lo + j] += u;
+            if (j != i) S[(lo + j) * d + lo + i] += u;
+        }
+    }
+}
+
+int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double *A, const double *Q,
+              const double *C, const double *R, const double *X0, const double *D, const double *P0,
+              const double *Pinf, double tol, double minpiv, double *out, double *beta_out, double *innov,
+              double *terms)
+{
+    if (p > 64 || d > 256 || d1 > d || n <= 0) return -1;
+    size_t sz = (size_t)n * (4 + 2 * d + 3 * n + 3 * p) + (size_t)p * (n + 2 * d + 2 * p + 4)
+                + (size_t)d * (2 * d + 4) + (size_t)(d + n + 2) * d + 64 + 4 * (size_t)d;
+    double *mem = calloc(sz, sizeof(double));
+    if (!mem) return -1;
+    double *a = mem, *a2 = a + n, *Am = a2 + n, *Am2 = Am + (size_t)n * d, *P = Am2 + (size_t)n * d;
+    double *T = P + (size_t)n * n, *G = T + (size_t)n * n, *AG = G + (size_t)n * p;
+    double *Ck = AG + (size_t)n * p, *lE = Ck + (size_t)p * n, *lEf = lE + (size_t)p * d, *F = lEf + (size_t)p * d;
+    double *Linf = F + (size_t)p * p, *lv = Linf + (size_t)p * p, *Rk = lv + p, *sumlv = Rk + p, *sdinf = sumlv + p;
+    double *S = sdinf + p, *s = S + (size_t)d * d, *Ssum = s + d, *work = Ssum + (size_t)d * d + 4 * d;
+    int obs[64];
+
+    memcpy(Am, X0, sizeof(double) * n * d);
+    memcpy(P, P0, sizeof(double) * n * n);
+    double logdet = 0.0, quad = 0.0, ldinf = 0.0;
+    long n_obs = 0, k_fold = -1, k_steady = -1, n_frozen = 0;
+    int lo = 0;            /* first diffuse column still augmented */
+    int steady = 0, have_inf = 0, frozen = 0, status = 0;
+
+    for (int k = 0; k < N && !status; k++) {
+        const double *yk = y + (size_t)k * p;
+        int m = 0;
+        for (int j = 0; j < p; j++)
+            if (isfinite(yk[j])) obs[m++] = j;
+        int c = d - lo;    /* augmented columns */
+        if (steady && m == p) {
+            /* phase 3: v = y - C a, lv = Linf^-1 v, a = A a + AG lv */
+            for (int j = 0; j < p; j++) {
+                double t = yk[j];
+                const double *cj = C + (size_t)j * n;
+                for (int i = 0; i < n; i++) t -= cj[i] * a[i];
+                lv[j] = t;
+                if (innov) innov[(size_t)k * p + j] = t / sdinf[j];
+            }
+            fsub(Linf, p, lv);
+            double q = 0.0;
+            for (int j = 0; j < p; j++) q += lv[j] * lv[j];
+            quad += q;
+            logdet += ldinf;
+            n_obs += p;
+            if (terms) terms[k] = -0.5 * (ldinf + q);
+            if (c > 0 && frozen) {  /* E settled: its sums later, from sum lv and the count */
+                for (int j = 0; j < p; j++) sumlv[j] += lv[j];
+                n_frozen++;
+            } else if (c > 0) {
+                /* lE = Linf^-1 (C Am + D) over the augmented columns; Am = A Am - AG lE */
+                for (int r = 0; r < p; r++)
+                    for (int j = 0; j < c; j++) {
+                        double t = D[(size_t)r * d + lo + j];
+                        for (int i = 0; i < n; i++) t += C[(size_t)r * n + i] * Am[(size_t)i * d + lo + j];
+                        lE[(size_t)r * c + j] = t;
+                    }
+                for (int j = 0; j < c; j++) {
+                    double col[64];
+                    for (int r = 0; r < p; r++) col[r] = lE[(size_t)r * c + j];
+                    fsub(Linf, p, col);
+                    for (int r = 0; r < p; r++) lE[(size_t)r * c + j] = col[r];
+                }
+                accumulate(d, lo, p, c, lE, lv, S, s);
+                double change = 0.0, size = 0.0;
+                for (int i = 0; i < n; i++)
+                    for (int j = 0; j < c; j++) {
+                        double t = 0.0;
+                        for (int l = 0; l < n; l++) t += A[(size_t)i * n + l] * Am[(size_t)l * d + lo + j];
+                        for (int r = 0; r < p; r++) t -= AG[(size_t)i * p + r] * lE[(size_t)r * c + j];
+                        change = fmax(change, fabs(t - Am[(size_t)i * d + lo + j]));
+                        size = fmax(size, fabs(t));
+                        Am2[(size_t)i * d + lo + j] = t;
+                    }
+                for (int i = 0; i < n; i++)
+                    memcpy(Am + (size_t)i * d + lo, Am2 + (size_t)i * d + lo, sizeof(double) * c);
+                if (change <= 1e-15 * size) {  /* settled to round-off: E constant from here */
+                    frozen = 1;
+                    memcpy(lEf, lE, sizeof(double) * p * c);
+                    memset(sumlv, 0, sizeof(double) * p);
+                    n_frozen = 0;
+                }
+            }
+            for (int i = 0; i < n; i++) {
+                double t = 0.0;
+                const double *ai = A + (size_t)i * n, *gi = AG + (size_t)i * p;
+                for (int j = 0; j < n; j++) t += ai[j] * a[j];
+                for (int j = 0; j < p; j++) t += gi[j] * lv[j];
+                a2[i] = t;
+            }
+            memcpy(a, a2, sizeof(double) * n);
+            continue;
+        }
+        if (steady) {  /* a missing channel: the frozen sums added, back to the covariance recursion */
+            if (frozen && n_frozen) {
+                accumulate(d, lo, p, c, lEf, sumlv, S, s);
+                for (int i = 0; i < c; i++)
+                    for (int j = 0; j < c; j++) {
+                        double u = 0.0;
+                        for (int r = 0; r < p; r++) u += lEf[(size_t)r * c + i] * lEf[(size_t)r * c + j];
+                        S[(lo + i) * d + lo + j] += (double)(n_frozen - 1) * u;
+                    }
+            }
+            frozen = 0;
+            n_frozen = 0;
+            steady = 0;
+            memcpy(P, Pinf, sizeof(double) * n * n);
+        }
+        if (innov)
+            for (int j = 0; j < p; j++) innov[(size_t)k * p + j] = NAN;
+        if (m > 0) {
+            for (int r = 0; r < m; r++) {
+                memcpy(Ck + (size_t)r * n, C + (size_t)obs[r] * n, sizeof(double) * n);
+                Rk[r] = R[obs[r]];
+            }
+            /* G = P Ck' (n x m), F = Ck G + R */
+            for (int i = 0; i < n; i++)
+                for (int r = 0; r < m; r++) {
+                    double t = 0.0;
+                    const double *pi = P + (size_t)i * n, *cr = Ck + (size_t)r * n;
+                    for (int j = 0; j < n; j++) t += pi[j] * cr[j];
+                    G[(size_t)i * m + r] = t;
+                }
+            for (int r = 0; r < m; r++)
+                for (int q = 0; q <= r; q++) {
+                    double t = (r == q) ? Rk[r] : 0.0;
+                    for (int i = 0; i < n; i++) t += 0.5 * (Ck[(size_t)r * n + i] * G[(size_t)i * m + q]
+                                                            + Ck[(size_t)q * n + i] * G[(size_t)i * m + r]);
+                    F[r * m + q] = F[q * m + r] = t;
+                }
+            for (int r = 0; r < m; r++) {
+                double t = yk[obs[r]];
+                const double *cr = Ck + (size_t)r * n;
+                for (int i = 0; i < n; i++) t -= cr[i] * a[i];
+                lv[r] = t;
+                /* before the start is folded in there is no proper innovation (its variance is
+                 * infinite along the diffuse directions): NaN */
+                if (innov && !(lo == 0 && d1 > 0)) innov[(size_t)k * p + obs[r]] = t / sqrt(F[r * m + r]);
+            }
+            if (!chol(F, m)) { status = k + 1; break; }
+            double ld = 0.0, q = 0.0;
+            for (int r = 0; r < m; r++) ld += 2.0 * log(F[r * m + r]);
+            fsub(F, m, lv);
+            for (int r = 0; r < m; r++) q += lv[r] * lv[r];
+            logdet += ld;
+            quad += q;
+            n_obs += m;
+            if (terms) terms[k] = (lo == 0 && d1 > 0) ? NAN : -0.5 * (ld + q);
+            /* G <- G L^-T (rows solved against L): Kf v = G lv, P_f = P - G G' */
+            for (int i = 0; i < n; i++) fsub(F, m, G + (size_t)i * m);
+            for (int i = 0; i < n; i++) {
+                double t = 0.0;
+                for (int r = 0; r < m; r++) t += G[(size_t)i * m + r] * lv[r];
+                a[i] += t;
+            }
+            if (c > 0) {
+                /* lE = L^-1 (Ck Am + D) over the augmented columns; S, s summed; Am -= G lE */
+                for (int r = 0; r < m; r++)
+                    for (int j = 0; j < c; j++) {
+                        double t = D[(size_t)obs[r] * d + lo + j];
+                        for (int i = 0; i < n; i++) t += Ck[(size_t)r * n + i] * Am[(size_t)i * d + lo + j];
+                        lE[(size_t)r * c + j] = t;
+                    }
+                for (int j = 0; j < c; j++) {
+                    double col[64];
+                    for (int r = 0; r < m; r++) col[r] = lE[(size_t)r * c + j];
+                    fsub(F, m, col);
+                    for (int r = 0; r < m; r++) lE[(size_t)r * c + j] = col[r];
+                }
+                accumulate(d, lo, m, c, lE, lv, S, s);
+                for (int i = 0; i < n; i++)
+                    for (int j = 0; j < c; j++) {
+                        double t = 0.0;
+                        for (int r = 0; r < m; r++) t += G[(size_t)i * m + r] * lE[(size_t)r * c + j];
+                        Am[(size_t)i * d + lo + j] -= t;
+                    }
+            }
+            for (int i = 0; i < n; i++)
+                for (int j = 0; j <= i; j++) {
+                    double t = 0.0;
+                    for (int r = 0; r < m; r++) t += G[(size_t)i * m + r] * G[(size_t)j * m + r];
+                    P[i * n + j] -= t;
+                    if (j != i) P[j * n + i] = P[i * n + j];
+                }
+        }
+        /* filtered -> predicted: a = A a, Am = A Am, P = A P A' + Q */
+        mm(A, a, a2, n, n, 1);
+        memcpy(a, a2, sizeof(double) * n);
+        if (c > 0) {
+            for (int i = 0; i < n; i++)
+                for (int j = 0; j < c; j++) {
+                    double t = 0.0;
+                    for (int l = 0; l < n; l++) t += A[(size_t)i * n + l] * Am[(size_t)l * d + lo + j];
+                    Am2[(size_t)i * d + lo + j] = t;
+                }
+            for (int i = 0; i < n; i++)
+                memcpy(Am + (size_t)i * d + lo, Am2 + (size_t)i * d + lo, sizeof(double) * c);
+        }
+        mm(A, P, T, n, n, n);
+        for (int i = 0; i < n; i++)
+            for (int j = 0; j <= i; j++) {
+                double t = 0.0;
+                const double *ti = T + (size_t)i * n, *aj = A + (size_t)j * n;
+                for (int l = 0; l < n; l++) t += ti[l] * aj[l];
+                P[i * n + j] = P[j * n + i] = t + 0.5 * (Q[i * n + j] + Q[j * n + i]);
+            }
+        if (lo == 0 && d1 > 0 && m > 0 && n_obs >= d && (k % 8 == 0)) {
+            if (fold(n, d, 0, d1, d, S, s, a, Am, P, &logdet, &quad, minpiv, work, NULL)) {
+                lo = d1;
+                k_fold = k;
+            }
+        }
+        if ((lo > 0 || d1 == 0) && Pinf && m == p) {
+            int close = 1;
+            for (int i = 0; i < n && close; i++)
+                for (int j = 0; j <= i; j++) {
+                    double scale = sqrt(fabs(Pinf[i * n + i] * Pinf[j * n + j]));
+                    if (fabs(P[i * n + j] - Pinf[i * n + j]) > tol * scale) { close = 0; break; }
+                }
+            if (close) {
+                if (!have_inf) {
+                    if (!steady_gain(n, p, A, C, R, Pinf, G, Linf, AG, &ldinf, sdinf)) { status = k + 1; break; }
+                    have_inf = 1;
+                }
+                steady = 1;
+                if (k_steady < 0) k_steady = k;
+            }
+        }
+    }
+    if (!status) {
+        int c = d - lo;
+        if (frozen && n_frozen) {
+            accumulate(d, lo, p, c, lEf, sumlv, S, s);
+            for (int i = 0; i < c; i++)
+                for (int j = 0; j < c; j++) {
+                    double u = 0.0;
+                    for (int r = 0; r < p; r++) u += lEf[(size_t)r * c + i] * lEf[(size_t)r * c + j];
+                    S[(lo + i) * d + lo + j] += (double)(n_frozen - 1) * u;
+                }
+        }
+        if (lo == 0 && d1 > 0 && d1 < d) {  /* the start never folded in alone: now, then the offsets */
+            if (!fold(n, d, 0, d1, d, S, s, a, Am, P, &logdet, &quad, 0.0, work, NULL)) status = N + 1;
+            else { lo = d1; k_fold = N; }
+        }
+        if (!status && lo < d) {
+            double *bo = beta_out ? beta_out + (lo - d1 > 0 ? lo - d1 : 0) : NULL;
+            if (!fold(n, d, lo, d, d, S, s, a, Am, P, &logdet, &quad, 0.0, work, bo)) status = N + 1;
+        }
+    }
+    out[0] = logdet;
+    out[1] = quad;
+    out[2] = (double)n_obs;
+    out[3] = (double)k_fold;
+    out[4] = (double)k_steady;
+    free(mem);
+    return status;
+}
