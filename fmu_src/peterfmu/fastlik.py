@@ -75,7 +75,7 @@ _SIGNATURES = {  # the C functions' result and argument types
     "pf_whittle": (_INT, [_INT] * 3 + [_PTR] + [_INT] + [_PTR] * 3 + [_INT] + [_PTR] * 4 + [_INT] * 2 + [_PTR] * 7),
     "pf_kernels": (None, [_INT] * 2 + [_PTR] * 2 + [_INT] + [_PTR] * 8),
     "pf_coefficients": (_INT, [_INT] * 3 + [_PTR] * 2 + [_DOUBLE] + [_PTR] * 4),
-    "pf_kalman": (_INT, [_INT] * 5 + [_PTR] * 9 + [_DOUBLE] * 2 + [_PTR] * 4),
+    "pf_kalman": (_INT, [_INT] * 5 + [_PTR] * 9 + [_DOUBLE] * 2 + [_PTR] * 5),
 }
 
 

@@ -137,14 +137,29 @@ def _phi1(z):
     return out
 
 
-def process_noise(A, G, W, T):
+def _eig(A):
+    """Eigen-decomposition of A and whether its eigenbasis is well conditioned enough to use."""
+    lam, V = np.linalg.eig(A)
+    return lam, V, np.linalg.cond(V) < 1e8
+
+
+def transition(A, T, eig=None):
+    """e^{A T}: V diag(e^{lam T}) V^-1 in the eigenbasis where it is well conditioned (as Q_d), the
+    balanced Pade exponential (:func:`peterfmu.statespace.zoh`) otherwise."""
+    lam, V, ok = eig or _eig(A)
+    if not ok:
+        return zoh(A, np.zeros((A.shape[0], 1)), T)[0]
+    return np.linalg.solve(V.T, (V * np.exp(lam * T)).T).T.real
+
+
+def process_noise(A, G, W, T, eig=None):
     """Covariance of the state increment over ``T`` [s] driven by white noise of two-sided PSD ``W``
     entering by ``G``: Q_d = int_0^T e^{A s} G W G' e^{A' s} ds, in closed form in the eigenbasis of A
     (A = V diag(lam) V^-1): Q_d = V [M_ij T phi1((lam_i + conj lam_j) T)] V^H, M = V^-1 G W G' V^-H.
     No exponential of a large augmented matrix: near a slow, undamped mode that loses digits.
     Falls back to Van Loan's exponential where A has no well-conditioned eigenbasis."""
-    lam, V = np.linalg.eig(A)
-    if np.linalg.cond(V) > 1e8:
+    lam, V, ok = eig or _eig(A)
+    if not ok:
         from .synth import process_noise as van_loan
         return van_loan(A, G, W, T)
     Gt = np.linalg.solve(V, G)
@@ -163,9 +178,10 @@ def discretize(lin, noise: Noise, fs: float, channels=OUTPUTS) -> Discrete:
     nx = A.shape[0]
     idx = [OUTPUTS.index(c) for c in channels]
     p = len(idx)
-    Ad, _ = zoh(A, B, T)
+    eig = _eig(A)
+    Ad = transition(A, T, eig)
     W = np.diag(np.asarray(noise.force_asd, float) ** 2 / 2.0)  # two-sided PSD of the forces
-    Qp = process_noise(A, B, W, T)
+    Qp = process_noise(A, B, W, T, eig)
     names = [f"{c}" for c in lin.coordinates] + [f"{c}_dot" for c in lin.coordinates]
     blocks_A, blocks_Q, cols_C, start, p0 = [Ad], [Qp], [Cs[idx]], [True] * nx, [0.0] * nx
     offsets = []
@@ -419,15 +435,19 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
     beta = np.zeros(max(d - sys.d1, 1))
     innov = np.empty((N, p)) if keep else None
     terms = np.empty(N) if keep else None
+    lvbuf = np.empty((N, p)) if d > sys.d1 else None  # the steady stretches' innovations (the offsets' sums)
     status = f(N, p, n, d, sys.d1, y.ctypes.data, *(a.ctypes.data for a in arrs),
                None if pinf is None else pinf.ctypes.data, STEADY_TOL, FOLD_PIVOT, out.ctypes.data,
                beta.ctypes.data, None if innov is None else innov.ctypes.data,
-               None if terms is None else terms.ctypes.data)
+               None if terms is None else terms.ctypes.data, None if lvbuf is None else lvbuf.ctypes.data)
     if status == N + 1:
         raise np.linalg.LinAlgError("the record does not determine the start: some direction of the initial "
                                     "state or an offset is never seen")
     if status > 0:
         raise np.linalg.LinAlgError(f"innovation covariance not positive definite at sample {status - 1}")
+    if status == -2:
+        raise np.linalg.LinAlgError("the steady-state filter has a unit pole: the offsets cannot be told from a "
+                                    "mode of the model")
     if status < 0:
         raise np.linalg.LinAlgError(f"the filter cannot run on this model ({p} channels, {d} diffuse "
                                     "components: at most 64 and 256)")

@@ -11,13 +11,15 @@
  *   2. the start folded in, once its block of S is well conditioned: its posterior given the
  *      offsets (a Schur complement) goes into the state, the offsets stay augmented;
  *   3. steady state, once P is within tol of the Riccati solution Pinf: constant gain, no covariance
- *      update; the offsets' response Am follows the constant-gain recursion until it has settled
- *      (then E is constant too). A sample with a missing channel returns to phase 2 from Pinf.
+ *      update; the offsets' sums over a stretch of it in closed form at its end (flush_offsets,
+ *      from the stretch's standardized innovations kept in lvbuf, N x p). A sample with a missing
+ *      channel returns to phase 2 from Pinf.
  * At the end the offsets are folded in the same way. All matrices row-major. A NaN in y is a
  * missing sample of that channel: no update from it.
  *
  * Returns 0, or k + 1 when the innovation covariance of sample k is not positive definite, or
- * N + 1 when the record does not determine beta, or -1 on bad sizes or no memory.
+ * N + 1 when the record does not determine beta, or -1 on bad sizes or no memory, or -2 when the
+ * steady closed loop has a unit pole (I - Phi singular) or lvbuf is missing.
  * out: [log det (sum log det F_k + log det S), quadratic (sum v' F^-1 v - s' S^-1 s), finite
  * samples, sample of the fold (-1: none), sample of the steady state (-1: none)]; beta_out: the
  * offsets' posterior mean (d - d1); innov (N x p, may be NULL): each channel's innovation over its
@@ -199,14 +201,198 @@ static void accumulate(int d, int lo, int m, int c, const double *E, const doubl
     }
 }
 
+/* solve M X = B in place (M n x n destroyed, B n x c overwritten by X) by Gaussian elimination with
+ * partial pivoting; 0 if M is singular */
+static int gsolve(double *M, double *B, int n, int c)
+{
+    for (int k = 0; k < n; k++) {
+        int piv = k;
+        for (int i = k + 1; i < n; i++)
+            if (fabs(M[i * n + k]) > fabs(M[piv * n + k])) piv = i;
+        if (!(fabs(M[piv * n + k]) > 0.0)) return 0;
+        if (piv != k) {
+            for (int j = 0; j < n; j++) { double t = M[k * n + j]; M[k * n + j] = M[piv * n + j]; M[piv * n + j] = t; }
+            for (int j = 0; j < c; j++) { double t = B[k * c + j]; B[k * c + j] = B[piv * c + j]; B[piv * c + j] = t; }
+        }
+        for (int i = k + 1; i < n; i++) {
+            double f = M[i * n + k] / M[k * n + k];
+            if (f == 0.0) continue;
+            for (int j = k; j < n; j++) M[i * n + j] -= f * M[k * n + j];
+            for (int j = 0; j < c; j++) B[i * c + j] -= f * B[k * c + j];
+        }
+    }
+    for (int k = n - 1; k >= 0; k--)
+        for (int j = 0; j < c; j++) {
+            double t = B[k * c + j];
+            for (int i = k + 1; i < n; i++) t -= M[k * n + i] * B[i * c + j];
+            B[k * c + j] = t / M[k * n + k];
+        }
+    return 1;
+}
+
+/* The offsets over one stretch of steady-state samples [k0, k0 + ns), in closed form instead of
+ * their response Am carried sample by sample: with the closed-loop matrix Phi = A - AG H (H =
+ * Linf^-1 C) the response is Am_j = Am* + Phi^j Delta (Am* its fixed point, Delta its value at the
+ * stretch's start less Am*), so lE_j = lE* + H Phi^j Delta and
+ *   s   += lE*' sum lv_j + Delta' sum_j Phi'^j H' lv_j     (a backward pass over the stored lv),
+ *   S   += ns lE*' lE* + lE*' H S1 Delta + (.)' + Delta' S2 Delta,
+ *   Am  <- Am* + Phi^ns Delta,
+ * S1 = sum_{j<ns} Phi^j, S2 = sum_{j<ns} Phi'^j H'H Phi^j by binary doubling (log2 ns products).
+ * The columns are [lo, d) of Am (n x d), S (d x d), s (d). work: 11 n^2 + 2 n c + n p + 2 n doubles. */
+static void flush_offsets(int n, int p, int d, int lo, long k0, long ns, const double *lvbuf, const double *H,
+                          const double *Phi, const double *Amstar, const double *lEstar, double *Am, double *S,
+                          double *s, double *work)
+{
+    int c = d - lo;
+    if (ns <= 0 || c <= 0) return;
+    double *r = work, *r2 = r + n, *Pk = r2 + n, *A1 = Pk + n * n, *A2 = A1 + n * n, *Poff = A2 + n * n;
+    double *R1 = Poff + n * n, *R2 = R1 + n * n, *T1 = R2 + n * n, *T2 = T1 + n * n, *Delta = T2 + n * n;
+    double *X = Delta + n * c, *M = X + n * c, *HT = M + n * n, *PhiT = HT + n * p;  /* X: n x c, M: n x n */
+    for (int i = 0; i < n; i++) {
+        for (int q = 0; q < p; q++) HT[i * p + q] = H[q * n + i];
+        for (int m = 0; m < n; m++) PhiT[i * n + m] = Phi[m * n + i];
+    }
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < c; j++) Delta[i * c + j] = Am[(size_t)i * d + lo + j] - Amstar[i * c + j];
+    /* z = sum_j Phi'^j H' lv_{k0+j}: r = H' lv_j + Phi' r from the last sample back */
+    memset(r, 0, sizeof(double) * n);
+    double sumlv[64] = {0};
+    for (long j = ns - 1; j >= 0; j--) {
+        const double *lv = lvbuf + (size_t)(k0 + j) * p;
+        for (int q = 0; q < p; q++) sumlv[q] += lv[q];
+        for (int i = 0; i < n; i++) {  /* (HT: H', PhiT: Phi', rows contiguous) */
+            double t = 0.0;
+            const double *hi = HT + (size_t)i * p, *pi = PhiT + (size_t)i * n;
+            for (int q = 0; q < p; q++) t += hi[q] * lv[q];
+            for (int m = 0; m < n; m++) t += pi[m] * r[m];
+            r2[i] = t;
+        }
+        memcpy(r, r2, sizeof(double) * n);
+    }
+    for (int i = 0; i < c; i++) {
+        double t = 0.0;
+        for (int q = 0; q < p; q++) t += lEstar[q * c + i] * sumlv[q];
+        for (int m = 0; m < n; m++) t += Delta[m * c + i] * r[m];
+        s[lo + i] += t;
+    }
+    /* M = H'H; S1, S2 and Phi^ns by doubling over the bits of ns */
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < n; j++) {
+            double t = 0.0;
+            for (int q = 0; q < p; q++) t += H[q * n + i] * H[q * n + j];
+            M[i * n + j] = t;
+        }
+    memcpy(Pk, Phi, sizeof(double) * n * n);
+    for (int i = 0; i < n * n; i++) { A1[i] = 0.0; R1[i] = 0.0; R2[i] = 0.0; Poff[i] = 0.0; }
+    for (int i = 0; i < n; i++) { A1[i * n + i] = 1.0; Poff[i * n + i] = 1.0; }
+    memcpy(A2, M, sizeof(double) * n * n);
+    for (long rem = ns; rem > 0; rem >>= 1) {
+        if (rem & 1) {  /* the block [off, off + 2^k): R1 += Poff A1, R2 += Poff' A2 Poff, Poff = Poff Pk */
+            mm(Poff, A1, T1, n, n, n);
+            for (int i = 0; i < n * n; i++) R1[i] += T1[i];
+            mm(A2, Poff, T1, n, n, n);
+            for (int i = 0; i < n; i++)
+                for (int j = 0; j < n; j++) {
+                    double t = 0.0;
+                    for (int m = 0; m < n; m++) t += Poff[m * n + i] * T1[m * n + j];
+                    R2[i * n + j] += t;
+                }
+            mm(Poff, Pk, T1, n, n, n);
+            memcpy(Poff, T1, sizeof(double) * n * n);
+        }
+        if (rem > 1) {  /* A1 += Pk A1, A2 += Pk' A2 Pk, Pk = Pk^2 */
+            mm(Pk, A1, T1, n, n, n);
+            for (int i = 0; i < n * n; i++) A1[i] += T1[i];
+            mm(A2, Pk, T1, n, n, n);
+            for (int i = 0; i < n; i++)
+                for (int j = 0; j < n; j++) {
+                    double t = 0.0;
+                    for (int m = 0; m < n; m++) t += Pk[m * n + i] * T1[m * n + j];
+                    T2[i * n + j] = t;
+                }
+            for (int i = 0; i < n * n; i++) A2[i] += T2[i];
+            mm(Pk, Pk, T1, n, n, n);
+            memcpy(Pk, T1, sizeof(double) * n * n);
+        }
+    }
+    /* S += ns lE*'lE* + lE*' H R1 Delta + (.)' + Delta' R2 Delta */
+    mm(R1, Delta, X, n, n, c);                       /* R1 Delta (n x c) */
+    for (int i = 0; i < c; i++)
+        for (int j = 0; j < c; j++) {
+            double t = 0.0, u = 0.0, w = 0.0, v = 0.0;
+            for (int q = 0; q < p; q++) t += lEstar[q * c + i] * lEstar[q * c + j];
+            for (int q = 0; q < p; q++) {        /* (H X)_qj and (H X)_qi */
+                double hx_j = 0.0, hx_i = 0.0;
+                for (int m = 0; m < n; m++) { hx_j += H[q * n + m] * X[m * c + j]; hx_i += H[q * n + m] * X[m * c + i]; }
+                u += lEstar[q * c + i] * hx_j;
+                w += lEstar[q * c + j] * hx_i;
+            }
+            for (int m = 0; m < n; m++) {
+                double t2 = 0.0;
+                for (int l = 0; l < n; l++) t2 += R2[m * n + l] * Delta[l * c + j];
+                v += Delta[m * c + i] * t2;
+            }
+            S[(lo + i) * d + lo + j] += (double)ns * t + u + w + v;
+        }
+    /* Am <- Am* + Phi^ns Delta */
+    mm(Poff, Delta, X, n, n, c);
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < c; j++) Am[(size_t)i * d + lo + j] = Amstar[i * c + j] + X[i * c + j];
+}
+
+/* the steady-state constants of the offsets: H = Linf^-1 C, Phi = A - AG H, Am* = (I - Phi)^-1 (-AG J),
+ * lE* = H Am* + J, J = Linf^-1 D[:, lo:]; 0 if I - Phi is singular. work: n^2 + p doubles */
+static int offset_constants(int n, int p, int d, int lo, const double *A, const double *C, const double *D,
+                            const double *Linf, const double *AG, double *H, double *Phi, double *Amstar,
+                            double *lEstar, double *work)
+{
+    int c = d - lo;
+    double col[64];
+    for (int i = 0; i < n; i++) {
+        for (int q = 0; q < p; q++) col[q] = C[q * n + i];
+        fsub(Linf, p, col);
+        for (int q = 0; q < p; q++) H[q * n + i] = col[q];
+    }
+    for (int j = 0; j < c; j++) {
+        for (int q = 0; q < p; q++) col[q] = D[q * d + lo + j];
+        fsub(Linf, p, col);
+        for (int q = 0; q < p; q++) lEstar[q * c + j] = col[q];   /* J for now */
+    }
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < n; j++) {
+            double t = A[i * n + j];
+            for (int q = 0; q < p; q++) t -= AG[i * p + q] * H[q * n + j];
+            Phi[i * n + j] = t;
+        }
+    double *M = work;
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < n; j++) M[i * n + j] = (i == j ? 1.0 : 0.0) - Phi[i * n + j];
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < c; j++) {
+            double t = 0.0;
+            for (int q = 0; q < p; q++) t -= AG[i * p + q] * lEstar[q * c + j];
+            Amstar[i * c + j] = t;
+        }
+    if (!gsolve(M, Amstar, n, c)) return 0;
+    for (int q = 0; q < p; q++)
+        for (int j = 0; j < c; j++) {
+            double t = lEstar[q * c + j];
+            for (int m = 0; m < n; m++) t += H[q * n + m] * Amstar[m * c + j];
+            lEstar[q * c + j] = t;
+        }
+    return 1;
+}
+
 int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double *A, const double *Q,
               const double *C, const double *R, const double *X0, const double *D, const double *P0,
               const double *Pinf, double tol, double minpiv, double *out, double *beta_out, double *innov,
-              double *terms)
+              double *terms, double *lvbuf)
 {
     if (p > 64 || d > 256 || d1 > d || n <= 0) return -1;
     size_t sz = (size_t)n * (4 + 2 * d + 3 * n + 3 * p) + (size_t)p * (n + 2 * d + 2 * p + 4)
-                + (size_t)d * (2 * d + 4) + (size_t)(d + n + 2) * d + 64 + 4 * (size_t)d;
+                + (size_t)d * (2 * d + 4) + (size_t)(d + n + 2) * d + 64 + 4 * (size_t)d
+                + (size_t)p * n + (size_t)n * n + (size_t)n * d + (size_t)p * d
+                + 12 * (size_t)n * n + 2 * (size_t)n * d + (size_t)n * p + 2 * (size_t)n + (size_t)p;
     double *mem = calloc(sz, sizeof(double));
     if (!mem) return -1;
     double *a = mem, *a2 = a + n, *Am = a2 + n, *Am2 = Am + (size_t)n * d, *P = Am2 + (size_t)n * d;
@@ -214,14 +400,16 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
     double *Ck = AG + (size_t)n * p, *lE = Ck + (size_t)p * n, *lEf = lE + (size_t)p * d, *F = lEf + (size_t)p * d;
     double *Linf = F + (size_t)p * p, *lv = Linf + (size_t)p * p, *Rk = lv + p, *sumlv = Rk + p, *sdinf = sumlv + p;
     double *S = sdinf + p, *s = S + (size_t)d * d, *Ssum = s + d, *work = Ssum + (size_t)d * d + 4 * d;
+    double *Hc = work + (size_t)(d + n + 2) * d + 64, *Phi = Hc + (size_t)p * n, *Amstar = Phi + (size_t)n * n;
+    double *lEstar = Amstar + (size_t)n * d, *work2 = lEstar + (size_t)p * d;
     int obs[64];
 
     memcpy(Am, X0, sizeof(double) * n * d);
     memcpy(P, P0, sizeof(double) * n * n);
     double logdet = 0.0, quad = 0.0, ldinf = 0.0;
-    long n_obs = 0, k_fold = -1, k_steady = -1, n_frozen = 0;
+    long n_obs = 0, k_fold = -1, k_steady = -1, k0 = 0, nseg = 0;
     int lo = 0;            /* first diffuse column still augmented */
-    int steady = 0, have_inf = 0, frozen = 0, status = 0;
+    int steady = 0, have_inf = 0, have_off = 0, status = 0;
 
     for (int k = 0; k < N && !status; k++) {
         const double *yk = y + (size_t)k * p;
@@ -245,42 +433,9 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             logdet += ldinf;
             n_obs += p;
             if (terms) terms[k] = -0.5 * (ldinf + q);
-            if (c > 0 && frozen) {  /* E settled: its sums later, from sum lv and the count */
-                for (int j = 0; j < p; j++) sumlv[j] += lv[j];
-                n_frozen++;
-            } else if (c > 0) {
-                /* lE = Linf^-1 (C Am + D) over the augmented columns; Am = A Am - AG lE */
-                for (int r = 0; r < p; r++)
-                    for (int j = 0; j < c; j++) {
-                        double t = D[(size_t)r * d + lo + j];
-                        for (int i = 0; i < n; i++) t += C[(size_t)r * n + i] * Am[(size_t)i * d + lo + j];
-                        lE[(size_t)r * c + j] = t;
-                    }
-                for (int j = 0; j < c; j++) {
-                    double col[64];
-                    for (int r = 0; r < p; r++) col[r] = lE[(size_t)r * c + j];
-                    fsub(Linf, p, col);
-                    for (int r = 0; r < p; r++) lE[(size_t)r * c + j] = col[r];
-                }
-                accumulate(d, lo, p, c, lE, lv, S, s);
-                double change = 0.0, size = 0.0;
-                for (int i = 0; i < n; i++)
-                    for (int j = 0; j < c; j++) {
-                        double t = 0.0;
-                        for (int l = 0; l < n; l++) t += A[(size_t)i * n + l] * Am[(size_t)l * d + lo + j];
-                        for (int r = 0; r < p; r++) t -= AG[(size_t)i * p + r] * lE[(size_t)r * c + j];
-                        change = fmax(change, fabs(t - Am[(size_t)i * d + lo + j]));
-                        size = fmax(size, fabs(t));
-                        Am2[(size_t)i * d + lo + j] = t;
-                    }
-                for (int i = 0; i < n; i++)
-                    memcpy(Am + (size_t)i * d + lo, Am2 + (size_t)i * d + lo, sizeof(double) * c);
-                if (change <= 1e-15 * size) {  /* settled to round-off: E constant from here */
-                    frozen = 1;
-                    memcpy(lEf, lE, sizeof(double) * p * c);
-                    memset(sumlv, 0, sizeof(double) * p);
-                    n_frozen = 0;
-                }
+            if (c > 0) {  /* the offsets' sums at the stretch's end (flush_offsets) */
+                memcpy(lvbuf + (size_t)k * p, lv, sizeof(double) * p);
+                nseg++;
             }
             for (int i = 0; i < n; i++) {
                 double t = 0.0;
@@ -292,18 +447,9 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             memcpy(a, a2, sizeof(double) * n);
             continue;
         }
-        if (steady) {  /* a missing channel: the frozen sums added, back to the covariance recursion */
-            if (frozen && n_frozen) {
-                accumulate(d, lo, p, c, lEf, sumlv, S, s);
-                for (int i = 0; i < c; i++)
-                    for (int j = 0; j < c; j++) {
-                        double u = 0.0;
-                        for (int r = 0; r < p; r++) u += lEf[(size_t)r * c + i] * lEf[(size_t)r * c + j];
-                        S[(lo + i) * d + lo + j] += (double)(n_frozen - 1) * u;
-                    }
-            }
-            frozen = 0;
-            n_frozen = 0;
+        if (steady) {  /* a missing channel: the stretch's offset sums, back to the covariance recursion */
+            flush_offsets(n, p, d, lo, k0, nseg, lvbuf, Hc, Phi, Amstar, lEstar, Am, S, s, work2);
+            nseg = 0;
             steady = 0;
             memcpy(P, Pinf, sizeof(double) * n * n);
         }
@@ -423,28 +569,31 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                     if (!steady_gain(n, p, A, C, R, Pinf, G, Linf, AG, &ldinf, sdinf)) { status = k + 1; break; }
                     have_inf = 1;
                 }
+                if (d - lo > 0 && !have_off) {
+                    if (!lvbuf || !offset_constants(n, p, d, lo, A, C, D, Linf, AG, Hc, Phi, Amstar, lEstar, work2)) {
+                        status = -2;
+                        break;
+                    }
+                    have_off = 1;
+                }
                 steady = 1;
+                k0 = k + 1;
+                nseg = 0;
                 if (k_steady < 0) k_steady = k;
             }
         }
     }
     if (!status) {
         int c = d - lo;
-        if (frozen && n_frozen) {
-            accumulate(d, lo, p, c, lEf, sumlv, S, s);
-            for (int i = 0; i < c; i++)
-                for (int j = 0; j < c; j++) {
-                    double u = 0.0;
-                    for (int r = 0; r < p; r++) u += lEf[(size_t)r * c + i] * lEf[(size_t)r * c + j];
-                    S[(lo + i) * d + lo + j] += (double)(n_frozen - 1) * u;
-                }
-        }
+        if (steady) flush_offsets(n, p, d, lo, k0, nseg, lvbuf, Hc, Phi, Amstar, lEstar, Am, S, s, work2);
+        (void)c;
         if (lo == 0 && d1 > 0 && d1 < d) {  /* the start never folded in alone: now, then the offsets */
             if (!fold(n, d, 0, d1, d, S, s, a, Am, P, &logdet, &quad, 0.0, work, NULL)) status = N + 1;
             else { lo = d1; k_fold = N; }
         }
         if (!status && lo < d) {
-            double *bo = beta_out ? beta_out + (lo - d1 > 0 ? lo - d1 : 0) : NULL;
+            /* (beta_out holds the offsets only: the columns from d1 on) */
+            double *bo = (beta_out && lo >= d1) ? beta_out + (lo - d1) : NULL;
             if (!fold(n, d, lo, d, d, S, s, a, Am, P, &logdet, &quad, 0.0, work, bo)) status = N + 1;
         }
     }
