@@ -39,25 +39,40 @@ def test_synth_writes_the_channels_asked_for_and_refuses_unknown_or_repeated_one
 
 
 def test_compare_json_shows_the_ideal_model_missing_the_upper_line(doublet_csv, capsys):
-    """compare --json: one object; the ideal model has no mode at the 0.585 Hz line, named as such."""
+    """compare --json: one object; the ideal model leaves the record's 0.585 Hz line in its
+    innovations (unexplained), and its error is far above 1."""
     assert main(["compare", str(doublet_csv), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["error"] > 2.0
-    kinds = {(m["kind"], round(m["frequency_hz"], 3)) for m in out["mismatches"]}
-    assert ("missing line", 0.585) in kinds
+    assert {"loglike", "noise", "lines", "whiteness", "unexplained", "by_channel"} <= set(out)
+    assert any(abs(u["frequency_hz"] - 0.585) < 0.002 for u in out["unexplained"])
 
 
 def test_diagnose_json_schema_and_selection(doublet_csv, capsys, tmp_path):
     """diagnose --json prints exactly one JSON object with the documented keys; the hidden effect is
-    selected first and the report is written."""
+    selected first, with its likelihood ratio, threshold and sigmas, and the report is written."""
     assert main(["diagnose", str(doublet_csv), "--json", "--quiet", "--candidate", "swing_anisotropy",
                  "--candidate", "kappa_t", "--report", str(tmp_path / "rep")]) == 0
     out = json.loads(capsys.readouterr().out)
     assert {"baseline_error", "candidates", "selected", "unexplained"} <= set(out)
-    assert out["selected"][0]["name"] == "swing_anisotropy"
-    assert set(out["selected"][0]) == {"name", "error", "parameters"}
-    assert out["selected"][0]["error"] < 0.5 * out["baseline_error"]
+    first = out["selected"][0]
+    assert first["name"] == "swing_anisotropy"
+    assert {"name", "error", "parameters", "lr", "threshold", "sigmas"} <= set(first)
+    assert first["lr"] > first["threshold"]
+    assert first["error"] < 0.5 * out["baseline_error"]
     assert (tmp_path / "rep" / "report.md").is_file() and (tmp_path / "rep" / "error.png").is_file()
+
+
+def test_fit_json_reports_sigmas_correlation_noise_and_whiteness(doublet_csv, capsys):
+    """fit --json: the hidden anisotropy with a sigma and a sandwich sigma, a correlation matrix with a
+    unit diagonal, the fitted noise levels and each channel's innovation whiteness."""
+    assert main(["fit", str(doublet_csv), "--effect", "swing_anisotropy", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    p = out["parameters"]["aniso_eps"]
+    assert abs(p["value"] - 0.05) < 5 * p["sigma"] and p["sigma_sandwich"] is not None
+    assert out["correlation"]["matrix"][0][0] == 1.0
+    assert set(out["whiteness"]) == {"x", "y", "z", "theta", "eta", "phi"}
+    assert "sensor_x" in out["noise"]
 
 
 @pytest.mark.parametrize("argv, match", [
@@ -68,8 +83,9 @@ def test_diagnose_json_schema_and_selection(doublet_csv, capsys, tmp_path):
      r"parameter aniso_eps = 2.0 \[1\] is out of range: allowed \[0, 0.5\]"),
     (["synth", "x.csv", "--fs", "0"], r"--fs 0.0: allowed a positive number"),
     (["fit", "{data}"], r"nothing to fit"),
-    (["diagnose", "{data}", "--segment", "9000"], r"segment 9000 s is 18000 samples at 2 Hz: allowed 16 samples"),
-    (["compare", "{data}", "--segment", "-1"], r"segment -1.0 s: allowed 0 \(the finest the record allows\)"),
+    (["diagnose", "{data}", "--segment", "9000"], r"--segment 9000.0 s: allowed 8 to 7200 s for this record"),
+    (["compare", "{data}", "--segment", "-1"], r"--segment -1.0: allowed a length in seconds >= 0"),
+    (["compare", "{data}", "--noise", "pink"], r"--noise 'pink': pink unknown; allowed white, red, drift"),
 ])
 def test_bad_input_is_one_line_naming_the_thing(argv, match, doublet_csv, capsys):
     """A user mistake: exit 2 and one line on stderr naming the thing, its value and what is allowed."""
@@ -85,8 +101,9 @@ def test_bad_input_is_one_line_naming_the_thing(argv, match, doublet_csv, capsys
 
 def test_user_effect_file_goes_through_the_same_api(doublet_csv, capsys):
     """validation/examples/electrostatic_spring.py: loaded by --effect-file, its parameter fitted by
-    compare (none is hidden: it stays within 2e-10 N m/rad of 0, 3 % of kappa_t) and listed."""
-    assert main(["compare", str(doublet_csv), "--json", "--effect-file",
-                 "validation/examples/electrostatic_spring.py", "--effect", "electrostatic_spring"]) == 0
+    fit (none is hidden: it is within 3 sigma of 0) and listed."""
+    assert main(["fit", str(doublet_csv), "--json", "--effect-file", "validation/examples/electrostatic_spring.py",
+                 "--effect", "electrostatic_spring", "--effect", "swing_anisotropy"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert abs(out["parameters"]["k_es"]) < 2e-10
+    k = out["parameters"]["k_es"]
+    assert abs(k["value"]) < 3 * k["sigma"]

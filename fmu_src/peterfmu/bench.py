@@ -11,6 +11,11 @@ step_cost
 large_steps
     Three days of the DoublePendulum at 1 s and at 0.04 s communication steps (quick: one hour),
     both exact ZOH: steps per second, wall time, and how far the two runs differ at common times.
+likelihood
+    One evaluation of the exact likelihood (:func:`peterfmu.kalman.loglike`, the C loop) of a 1-day,
+    25 Hz, 6-channel record (quick: 2 h) under the single and the double pendulum: seconds, the best
+    of three, with and without the channel offsets, and the samples at which the start was folded in
+    and the steady gain taken.
 diagnosis
     ``diagnose`` on a 2 h, 25 Hz, 6-channel record (quick: 20 min) and a 1-day record (not in
     quick): wall time, peak memory, and the ratio to one ``scipy.signal.welch`` pass over the
@@ -34,7 +39,7 @@ import numpy as np
 
 from .model import OUTPUTS
 
-SECTIONS = ("step_cost", "large_steps", "diagnosis", "loading")
+SECTIONS = ("step_cost", "large_steps", "likelihood", "diagnosis", "loading")
 
 _EMPTY_SLAVE = '''"""An FMU that does nothing, with six outputs: the step-cost floor of pythonfmu + fmpy."""
 import builtins
@@ -169,6 +174,33 @@ def large_steps(quick: bool, workdir: Path, progress=print) -> dict:
     diff = float(np.max(np.abs(a - b) / np.where(scale > 0, scale, 1.0)))
     progress(f"  the two runs agree at every second to {diff:.2g} of each output's amplitude (both exact)")
     return {"model": "double", "span_s": span, "runs": runs, "max_relative_difference": diff}
+
+
+# -- likelihood -----------------------------------------------------------------------------------
+def likelihood(quick: bool, workdir: Path, progress=print) -> dict:
+    """Seconds of one exact-likelihood evaluation of a synthetic record of each model."""
+    from . import kalman
+    from .model import assemble
+    from .synth import synthesize
+    duration = 7200.0 if quick else 86400.0
+    out = {}
+    for model in ("single", "double"):
+        syn = synthesize(model, {"theta_start": 1e-5},
+                         duration=duration, fs=25.0, seed=5)
+        sysd = kalman.discretize(assemble(model), kalman.Noise(), 25.0)
+        row = {}
+        for label, s in (("offsets", sysd), ("no offsets", kalman.without_offsets(sysd))):
+            best = np.inf
+            for _ in range(3):
+                t0 = time.perf_counter()
+                r = kalman.loglike(syn.outputs, s)
+                best = min(best, time.perf_counter() - t0)
+            row[label] = {"seconds": best, "fold_at": r.fold_at, "steady_at": r.steady_at}
+        out[model] = {"samples": len(syn.outputs), **row}
+        progress(f"  {model}: {len(syn.outputs)} samples x 6 channels, one evaluation {row['offsets']['seconds']:.3f} s "
+                 f"({row['no offsets']['seconds']:.3f} s without offsets), steady gain from sample "
+                 f"{row['offsets']['steady_at']}")
+    return out
 
 
 # -- diagnosis ------------------------------------------------------------------------------------

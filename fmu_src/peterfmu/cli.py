@@ -222,34 +222,42 @@ def _progress(args):
     return lambda line: print(line, file=sys.stderr, flush=True)
 
 
+def _noise(args, m):
+    from .exact import NoiseSpec
+    return NoiseSpec.parse(getattr(args, "noise", None), m.fs, m.duration)
+
+
+def _problem(args, effects=()):
+    from .exact import Problem
+    m = _measurement(args)
+    return Problem(m, args.model, _overrides(args, effects), _noise(args, m), threads=getattr(args, "workers", None),
+                   segment_s=args.segment)
+
+
 def cmd_compare(args) -> int:
-    """The model (with --effect ...) fitted to a record and compared with it."""
-    from .compare import Problem
+    """The model (with --effect ... at their --set values) fitted to a record (its noise levels) and
+    compared with it."""
+    from .residuals import compare_fit
 
     _load_effect_files(args)
     effects = tuple(args.effect or ())
-    overrides = _overrides(args, effects)
-    pb = Problem(_measurement(args), args.model, overrides, segment_s=args.segment)
-    cmp = pb.compare(effects)
+    pb = _problem(args, effects)
+    fit = pb.fit(effects)
+    cmp = compare_fit(pb, fit)
     if args.report:
         from .report import write_compare_report
         path = write_compare_report(pb, cmp, args.report)
         print(f"wrote {path}", file=sys.stderr)
     if args.json:
-        print(json.dumps({"error": cmp.error, "effects": list(effects),
-                          "parameters": {k: float(v) for k, v in cmp.fit.parameters.items()},
-                          "by_channel": cmp.by_channel,
-                          "lines": [ln.as_dict() for ln in cmp.lines], "modes": cmp.modes,
-                          "mismatches": [m.as_dict() for m in cmp.mismatches],
-                          "unexplained": cmp.unexplained()}))
+        print(json.dumps({"effects": list(effects), "loglike": fit.loglike,
+                          "parameters": {k: float(v) for k, v in fit.parameters.items()},
+                          "noise": fit.levels, **cmp.as_json()}))
         return 0
-    from .report import _breakdown, _lines_table
-    print(f"error {cmp.error:.4g}  (about 1: the model explains the record to its noise)")
-    for k, v in cmp.fit.parameters.items():
-        print(f"  {k} = {v:.6g}")
-    print("\n".join(_lines_table(cmp)))
-    print("\nerror per channel and band:")
-    print("\n".join(_breakdown(cmp)))
+    from .report import lines_table, breakdown
+    print(f"error {cmp.error:.4g}  (about 1: the model explains the record to its noise); log L {fit.loglike:.10g}")
+    print("\n".join(lines_table(cmp)))
+    print("\nerror per channel:")
+    print("\n".join(breakdown(cmp)))
     return 0
 
 
@@ -258,8 +266,9 @@ def cmd_diagnose(args) -> int:
     from .diagnose import diagnose, format_diagnosis
 
     _load_effect_files(args)
-    d = diagnose(_measurement(args), args.model, _overrides(args), names=args.candidate,
-                 progress=_progress(args), workers=args.workers, segment_s=args.segment)
+    m = _measurement(args)
+    d = diagnose(m, args.model, _overrides(args), names=args.candidate, progress=_progress(args),
+                 workers=args.workers, noise=_noise(args, m), segment_s=args.segment)
     if args.report:
         from .report import write_diagnosis_report
         path = write_diagnosis_report(d, args.report)
@@ -274,19 +283,26 @@ def cmd_fit(args) -> int:
 
     _load_effect_files(args)
     effects = tuple(args.effect or ())
-    res = fit(_measurement(args), effects, tuple(args.param or ()), args.model, _overrides(args, effects),
-              segment_s=args.segment)
+    pb = _problem(args, effects)
+    res = fit(pb.m, effects, tuple(args.param or ()), args.model, problem=pb)
     if args.json:
         print(json.dumps(res.as_json()))
         return 0
-    print(f"error {res.error:.4g}")
-    print(f"{'parameter':<14}{'estimate':>16}{'sigma':>12}")
+    print(f"error {res.error:.4g}; log L {res.loglike:.10g}")
+    print(f"{'parameter':<14}{'estimate':>18}{'sigma':>12}{'sandwich':>12}")
     for n in res.names:
-        print(f"{n:<14}{res.values[n]:>16.8g}{res.errors[n]:>12.3g}")
+        print(f"{n:<14}{res.values[n]:>18.10g}{res.errors[n]:>12.3g}{res.sandwich.get(n, float('nan')):>12.3g}")
+    if res.unconstrained:
+        print("not constrained by this record: " + ", ".join(res.unconstrained))
+    if res.held:
+        print("at a bound of its range (no sigma): " + ", ".join(res.held))
     if len(res.names) > 1:
         print("correlation:")
         for n, row in zip(res.names, res.correlation):
             print(f"  {n:<12}" + " ".join(f"{c:7.3f}" for c in row))
+    print("innovations (white with unit variance where the model explains the record):")
+    for c, w in res.whiteness.items():
+        print(f"  {c:<6} variance {w['variance']:.4g}  Ljung-Box {w['ljung_box']:.4g}  p {w['p_value']:.3g}")
     return 0
 
 
@@ -395,8 +411,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--gaps", choices=("segment", "refuse"), default="segment",
                        help="NaN samples: analyse the stretches between them (default) or refuse the file")
         p.add_argument("--segment", type=float, default=None, metavar="SECONDS",
-                       help="Welch segment length [s] (default: 1/4.5 of the record, at most 1800 s or 4 "
-                            "periods of the slowest mode; 0: the finest the record allows, 8 segments)")
+                       help="Welch segment length [s] of the spectra that find the record's lines and score the "
+                            "innovations (default: 8 segments over the longest stretch without gaps)")
+        p.add_argument("--noise", default="white", metavar="KINDS",
+                       help="readout noise of the model: white (default), red (Ornstein-Uhlenbeck states at three "
+                            "corners, a 1/f-like floor), drift (a random walk per channel), or red+drift")
         p.add_argument("--effect-file", action="append", help="a Python file defining Effect subclasses")
         if effects:
             p.add_argument("--effect", action="append", help="effect added to the model (repeatable)")
@@ -410,7 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("diagnose", help="which effects a measurement needs (forward selection)")
     data_args(p, effects=False)
     p.add_argument("--candidate", action="append", help="try only these candidates (default: all)")
-    p.add_argument("--workers", type=int, default=None, help="processes for the candidate fits (default: CPUs)")
+    p.add_argument("--workers", type=int, default=None, help="threads for the likelihood's evaluations (default: CPUs)")
     p.add_argument("--report", help="folder for report.md and plots")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

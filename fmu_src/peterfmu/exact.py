@@ -39,6 +39,10 @@ from .model import INPUTS, OUTPUTS, assemble
 from .parameters import ParameterError, Values
 
 
+LEVEL_RANGE = 1e3
+"""How far a noise level may move from its start, each way, as a factor."""
+
+
 class FitError(RuntimeError):
     """A fit that could not be carried out (no valid model near the start, a singular filter)."""
 
@@ -185,10 +189,13 @@ class Problem:
     noise : NoiseSpec, optional
     threads : int, optional
         Threads for the gradient's evaluations (default: the CPUs available, at most 8).
+    segment_s : float, optional
+        Welch segment length [s] of :attr:`spectra` (default: 8 segments over the longest stretch
+        without gaps).
     """
 
     def __init__(self, measurement, model="single", overrides=None, noise: NoiseSpec | None = None,
-                 threads: int | None = None):
+                 threads: int | None = None, segment_s: float | None = None):
         self.m = measurement
         self.model = model
         self.overrides = dict(overrides or {})
@@ -203,6 +210,9 @@ class Problem:
         self.threads = threads or max(1, min(len(os.sched_getaffinity(0)), 8))
         self.evaluations = 0
         self._spectra = None
+        self.segment_s = segment_s
+        if segment_s is not None and not (segment_s >= 0 and math.isfinite(segment_s)):
+            raise ParameterError(f"--segment {segment_s!r}: allowed a length in seconds >= 0 (0: the default)")
 
     # -- the model -------------------------------------------------------------------------
     def _level_names(self):
@@ -260,8 +270,16 @@ class Problem:
         """Welch cross-spectra of the record (lines, noise starts, the error's bands)."""
         if self._spectra is None:
             from .spectral import cross_spectra
+            nper = None
+            if self.segment_s:
+                nper = int(round(self.segment_s * self.fs))
+                nper -= nper % 2
+                longest = max(b - a for a, b in self.m.segments)
+                if nper < 16 or nper > longest:
+                    raise ParameterError(f"--segment {self.segment_s!r} s: allowed {16 / self.fs:g} to "
+                                         f"{longest / self.fs:g} s for this record")
             self._spectra = cross_spectra(np.nan_to_num(self.y), self.fs, self.channels, segments=self.m.segments,
-                                          scale=np.ones(len(self.channels)))
+                                          nperseg=nper, scale=np.ones(len(self.channels)))
         return self._spectra
 
     def noise_start(self, effects=(), params=None) -> dict:
@@ -436,15 +454,15 @@ class Problem:
             ok = ok and ok2
         _, c = self.profile(effects, params, levels)
         levels = {k: v * math.sqrt(c) for k, v in levels.items()}
+        ll = self.evaluate(effects, params, levels).value  # (the levels as returned give this log L)
         return ExactFit(effects, params, tuple(names), levels, float(ll), len(names) + len(free_levels),
                         self.evaluations - n0, ok)
 
     def _stage(self, effects, names, params, levels, free_levels, maxiter):
         keys = list(names) + list(free_levels)
         start = np.array([params[n] for n in names] + [math.log(levels[n]) for n in free_levels])
-        # a level may move by a factor e^20 either way from its start (the noise start is rough, but
-        # not by more; beyond it the filter's covariances over- or underflow)
-        bounds = [self.bounds(effects, n) for n in names] + [(u - 20.0, u + 20.0) for u in start[len(names):]]
+        bounds = [self.bounds(effects, n) for n in names] + [self.level_bounds(n, u)
+                                                             for n, u in zip(free_levels, start[len(names):])]
 
         def unpack(x):
             p = {**params, **dict(zip(names, x[:len(names)]))}
@@ -471,6 +489,14 @@ class Problem:
             x, fx, ok = start, f0, True
         p, lv = unpack(x)
         return p, lv, fx, ok
+
+    def level_bounds(self, name, ln_start):
+        """Range of a level's logarithm: within LEVEL_RANGE of its start (the spectra's estimate).
+        A model that lacks a line drives some levels to extremes to make up for it (a channel
+        without noise, a force without bound), where the innovations' covariance is singular to
+        round-off and the likelihood loses its digits."""
+        r = math.log(LEVEL_RANGE)
+        return (ln_start - r, ln_start + r)
 
     def full_vector(self, fit: ExactFit):
         """(names, values, bounds) of every parameter the covariance is taken in: the fitted
@@ -532,6 +558,7 @@ class Problem:
         for i in range(k):
             H[i, i] = (diag[(i, 1)] + diag[(i, -1)] - 2 * f0) / h[i] ** 2
         acc = {}
+        vals = [v if np.isfinite(v) else np.nan for v in vals]
         for (i, j, si, sj), v in zip(index, vals):
             if i != j:
                 acc[(i, j)] = acc.get((i, j), 0.0) + si * sj * v
@@ -561,7 +588,7 @@ class Problem:
                     r.append(xx)
                 tp, tm = self._map(lambda xx: self._at(fit, xx, keep=True).terms, r)
                 scores.append((tp - tm) / (2 * h[i]))
-            g = np.array(scores).T  # (N, free)
+            g = np.nan_to_num(np.array(scores).T)  # (N, free); no terms before the start is folded in
             block = 64
             nb = len(g) // block
             gb = g[:nb * block].reshape(nb, block, -1).sum(axis=1)
@@ -587,23 +614,38 @@ class Problem:
 
     def _scales(self, f, x, bounds, f0):
         """Each parameter's standard error from a probe of the curvature along its axis, the
-        optimizer's units: the step is grown or shrunk until it moves log L by 0.1 to 10 units."""
+        optimizer's units: the step is grown or shrunk until it moves log L by 0.1 to 10 units.
+        At a bound (a loss of zero) the probe is one-sided: x + h and x + 2h."""
         h = np.where(np.abs(x) > 0, 1e-4 * np.abs(x), 1e-6)
         h = np.array([min(0.1 * (hi - lo), hh) if np.isfinite(hi - lo) else hh for hh, (lo, hi) in zip(h, bounds)])
         out = np.full(len(x), np.nan)
         todo = np.ones(len(x), bool)
+
+        def offsets(i):
+            lo, hi = bounds[i]
+            if x[i] - h[i] >= lo and x[i] + h[i] <= hi:
+                return (-1.0, 1.0)
+            return (1.0, 2.0) if x[i] + 2 * h[i] <= hi else (-2.0, -1.0)
+
         for _ in range(8):
             idx = np.flatnonzero(todo)
+            steps = [offsets(i) for i in idx]
             pts = []
-            for i in idx:
-                for s in (+1, -1):
+            for i, st in zip(idx, steps):
+                for s_ in st:
                     xx = x.copy()
-                    xx[i] += s * h[i]
+                    xx[i] += s_ * h[i]
                     pts.append(xx)
             vals = np.array(self._map(f, pts)).reshape(len(idx), 2)
-            for i, (a, b) in zip(idx, vals):
-                move = np.nanmax(np.abs(np.array([a, b]) - f0)) if np.isfinite([a, b]).any() else np.inf
-                curv = -(a + b - 2 * f0) / h[i] ** 2
+            for i, (a, b), st in zip(idx, vals, steps):
+                if not np.isfinite([a, b]).all():  # a probe beyond the model's validity: shrink it
+                    h[i] /= 10.0
+                    continue
+                move = np.nanmax(np.abs(np.array([a, b]) - f0)) if np.isfinite([a, b]).all() else np.inf
+                if st == (-1.0, 1.0):
+                    curv = -(a + b - 2 * f0) / h[i] ** 2
+                else:  # f0, f(1h), f(2h) (or f(-2h), f(-1h), f0): the second difference
+                    curv = -(b - 2 * a + f0) / h[i] ** 2 if st == (1.0, 2.0) else -(f0 - 2 * b + a) / h[i] ** 2
                 if 0.1 <= move <= 10 and np.isfinite(curv) and curv > 0:
                     out[i], todo[i] = 1.0 / math.sqrt(curv), False
                 elif move > 10 or not np.isfinite(move):
@@ -621,26 +663,30 @@ class Problem:
         h = 1e-3
         best = {"u": np.zeros(len(x0)), "f": f0}
 
-        def fg(u):
+        def fg(u):  # log L and its forward-difference gradient (steps of 1e-3 standard errors)
             x = x0 + u * scale
             pts = [x]
             for i in range(len(x)):
-                for s in (+1, -1):
-                    uu = u.copy()
-                    uu[i] += s * h
-                    pts.append(x0 + uu * scale)
+                uu = u.copy()
+                uu[i] += h
+                pts.append(x0 + uu * scale)
             vals = np.array(self._map(f, pts))
             fx = vals[0]
             if not np.isfinite(fx):
                 return 1e300, np.zeros(len(u))
             if fx > best["f"]:
                 best.update(u=u.copy(), f=fx)
-            pair = vals[1:].reshape(len(x), 2)
-            g = np.where(np.isfinite(pair).all(axis=1), (pair[:, 0] - pair[:, 1]) / (2 * h),
-                         np.where(np.isfinite(pair[:, 0]), (pair[:, 0] - fx) / h, (fx - pair[:, 1]) / h))
+            with np.errstate(invalid="ignore"):
+                g = (vals[1:] - fx) / h
+            if not np.all(np.isfinite(g)):  # a step beyond a bound: the backward difference there
+                for i in np.flatnonzero(~np.isfinite(g)):
+                    uu = u.copy()
+                    uu[i] -= h
+                    g[i] = (fx - f(x0 + uu * scale)) / h
+            g = np.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
             return -fx, -g
 
         res = minimize(fg, np.zeros(len(x0)), jac=True, method="L-BFGS-B", bounds=ub,
-                       options={"maxiter": maxiter, "ftol": 1e-12, "gtol": 1e-4, "maxls": 30})
+                       options={"maxiter": maxiter, "ftol": 1e-10, "gtol": 1e-2, "maxls": 30})
         u = best["u"]
         return x0 + u * scale, best["f"], bool(res.success)

@@ -1,18 +1,22 @@
-"""Fit with uncertainties (issue #5, ``peterfmu fit``): estimates, standard errors, correlations.
+"""``peterfmu fit``: estimates, standard errors and correlations on the exact likelihood.
 
-The standard errors are the inverse curvature of the profile log-likelihood (nuisance parameters
-maximised out) at its maximum, by central differences with steps of about one standard error
-(the observed Fisher information of the Whittle likelihood, :mod:`peterfmu.likelihood`).
+The estimates maximise the exact Gaussian likelihood of the record (:mod:`peterfmu.kalman`) over
+the chosen parameters and the noise levels (:mod:`peterfmu.exact`); the standard errors come from
+the observed information (the negative Hessian of log L at the maximum, every noise level
+included), with the sandwich ones beside them; the innovations' whiteness per channel says where a
+fitted model still fails.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from .compare import Problem, _step, candidate, curvature
+from .candidates import candidate
 from .effects import resolve
+from .exact import NoiseSpec, Problem
 from .parameters import ParameterError
+from .residuals import compare_fit
 
 
 @dataclass
@@ -21,15 +25,21 @@ class FitResult:
 
     Attributes
     ----------
-    values, errors : dict
-        Estimate and 1-sigma standard error per parameter [its unit]; the error is NaN for a
-        parameter held at a bound and inf for one the record does not constrain (a flat profile).
+    values, errors, sandwich : dict
+        Estimate and 1-sigma standard errors (observed information; sandwich) per parameter [its
+        unit]; NaN for a parameter held at a bound or one the record does not constrain.
     correlation : ndarray, shape (k, k)
-        Correlation matrix in the order of ``names``.
+        Correlation matrix (observed information) in the order of ``names``.
     names : tuple of str
     loglike, error : float
-        Maximised log-likelihood and the error (:mod:`peterfmu.compare`).
+        Maximised log-likelihood and the error (:mod:`peterfmu.residuals`).
     effects : tuple of str
+    levels : dict
+        Fitted noise levels (ASDs).
+    whiteness : dict
+        Per channel, the innovations' Ljung-Box statistic, p-value and variance.
+    held, unconstrained : tuple of str
+        Parameters at a bound of their range; parameters the record does not constrain.
     """
 
     values: dict
@@ -39,82 +49,62 @@ class FitResult:
     loglike: float
     error: float
     effects: tuple
+    sandwich: dict = field(default_factory=dict)
+    levels: dict = field(default_factory=dict)
+    whiteness: dict = field(default_factory=dict)
+    held: tuple = ()
+    unconstrained: tuple = ()
 
     def as_json(self) -> dict:
         return {"effects": list(self.effects), "error": self.error, "loglike": self.loglike,
-                "parameters": {n: {"value": self.values[n], "sigma": _finite(self.errors[n])} for n in self.names},
+                "parameters": {n: {"value": self.values[n], "sigma": _finite(self.errors[n]),
+                                   "sigma_sandwich": _finite(self.sandwich.get(n, np.nan))} for n in self.names},
                 "correlation": {"names": list(self.names),
-                                "matrix": [[_finite(c) for c in row] for row in self.correlation.tolist()]}}
+                                "matrix": [[_finite(c) for c in row] for row in self.correlation.tolist()]},
+                "noise": self.levels, "whiteness": self.whiteness,
+                "held_at_bound": list(self.held), "unconstrained": list(self.unconstrained)}
 
 
 def _finite(v):
-    """JSON has no NaN or inf: a parameter held at a bound (NaN) or not constrained by the record (inf)
-    has sigma null."""
+    """JSON has no NaN or inf: a sigma that does not exist is null."""
     return float(v) if np.isfinite(v) else None
 
 
-def fit(measurement, effects=(), params=(), model="single", overrides=None, problem=None,
-        segment_s=None) -> FitResult:
+def fit(measurement, effects=(), params=(), model="single", overrides=None, noise: NoiseSpec | None = None,
+        workers=None, problem: Problem | None = None) -> FitResult:
     """Fit the effects' parameters (and the re-estimated ``params``) to ``measurement``.
 
     Parameters
     ----------
+    measurement : Measurement
     effects : sequence of str
         Effects in the model; their fit parameters are estimated.
     params : sequence of str
         Table parameters re-estimated as well (e.g. ``kappa_t``).
-    segment_s : float, optional
-        Welch segment length [s] (see :func:`peterfmu.compare.welch_segment`).
+    model : {"single", "double"}
+    overrides : dict, optional
+        Fixed values (``--set``): also the start of the fitted ones.
+    noise : NoiseSpec, optional
+        Readout-noise states (default: white and an offset per channel).
     """
     effects = tuple(effects)
-    pb = problem or Problem(measurement, model, overrides, segment_s=segment_s)
     names = tuple(dict.fromkeys([n for e in resolve(effects) for n in e.fit_names()] + list(params)))
     for n in params:
         candidate(n, model)  # a named parameter must be one the diagnosis can re-estimate
     if not names:
         raise ParameterError("nothing to fit: allowed --effect NAME (an effect with parameters) or --param NAME")
-    best = pb.polish(pb.fit(effects, names), names)
-    x0 = np.array([best.parameters[n] for n in names])
-    h0 = np.array([0.1 * _step(n, v, pb.bounds(effects, n)) for n, v in zip(names, x0)])
-
-    def negll(x):
-        try:
-            return -pb.profile(effects, {**best.parameters, **dict(zip(names, x))}, start=best.nuisance)[0]
-        except (ParameterError, np.linalg.LinAlgError):
-            return np.inf
-
-    # a parameter at a bound (a loss of zero) has no two-sided curvature: it is held there, and
-    # gets no standard error (NaN), the others theirs at it held
-    bounds = [pb.bounds(effects, n) for n in names]
-    inner = np.array([lo + 2 * h < x < hi - 2 * h for x, h, (lo, hi) in zip(x0, h0, bounds)])
-    k = len(names)
-    cov = np.full((k, k), np.nan)
-    if inner.any():
-        def negll_inner(xi):
-            x = x0.copy()
-            x[inner] = xi
-            return negll(x)
-
-        # (the steps keep the fit's choice of modes that start stationary: Problem.frozen)
-        with np.errstate(divide="ignore", invalid="ignore"), pb.frozen(best):  # a flat parameter's steps reach inf
-            H = curvature(negll_inner, x0[inner], h0[inner])
-        # a parameter the record does not constrain (a bounce loss with no bounce line: its profile
-        # stays flat until the growing steps leave the bounds) has no curvature: sigma inf, and the
-        # others get theirs with it held: their rows of H (each diagonal probe moves one parameter,
-        # each cross term two) never involve it, only its own inf differences are dropped
-        flat = ~(np.isfinite(np.diag(H)) & (np.diag(H) > 0))
-        if flat.any():
-            idx = np.flatnonzero(inner)
-            cov[idx[flat], idx[flat]] = np.inf
-            inner[idx[flat]] = False
-            H = H[np.ix_(~flat, ~flat)]
-        if inner.any():
-            try:
-                cov[np.ix_(inner, inner)] = np.linalg.inv(H)
-            except np.linalg.LinAlgError:
-                cov[np.ix_(inner, inner)] = np.inf
-    sig = np.sqrt(np.abs(np.diag(cov)))
-    with np.errstate(invalid="ignore"):
-        corr = cov / np.outer(sig, sig)
-    return FitResult({n: float(v) for n, v in zip(names, x0)}, {n: float(s) for n, s in zip(names, sig)},
-                     corr, names, best.loglike, pb.evaluate(best).error, effects)
+    pb = problem or Problem(measurement, model, overrides, noise, threads=workers)
+    best = None
+    for st in pb.starts(effects, names):
+        f = pb.fit(effects, names, params=st)
+        if best is None or f.loglike > best.loglike:
+            best = f
+    cov = pb.covariance(best)
+    cmp = compare_fit(pb, best)
+    corr = cov.correlation(list(names))
+    sig = {n: cov.sigma(n) for n in names}
+    sw = {n: cov.sigma(n, "sandwich") for n in names}
+    for n in cov.unconstrained:
+        sig[n] = sw[n] = float("nan")
+    return FitResult({n: float(best.parameters[n]) for n in names}, sig, corr, names, best.loglike, cmp.error, effects,
+                     sw, dict(best.levels), cmp.whiteness, cov.held, cov.unconstrained)

@@ -397,10 +397,10 @@ def riccati(A, Q, C, R, tol: float = 1e-14, max_iter: int = 200):
     return Hk
 
 
-STEADY_TOL = 1e-9
-"""The filter takes the steady-state gain once every entry of its covariance P is within this
-fraction of sqrt(Pinf_ii Pinf_jj) of the Riccati solution's (the log-likelihood's change from it is
-below 1e-9 of a unit on a day at 25 Hz; tested against the reference)."""
+STEADY_TOL = 1e-6
+"""The filter takes the steady-state gain once what is left of the record times
+sum_c |C (P - Pinf) C'|_cc / Finf_cc, a bound on what the switch changes in log L [units], is below
+this (tested against the reference, which never switches)."""
 FOLD_PIVOT = 1e-4
 """The start is folded into the state once the smallest pivot of its equilibrated Cholesky factor
 exceeds this (a condition number below ~1e8)."""

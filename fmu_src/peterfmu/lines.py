@@ -1,5 +1,5 @@
-"""Lines in a record's spectra: where they are, how wide, in which channels (issue #5, "where it
-fails"). Pure functions of :class:`~peterfmu.spectral.Spectra`."""
+"""Lines in a record's spectra: where they are, how wide, in which channels ("where it fails", the
+error's bands, start values). Pure functions of :class:`~peterfmu.spectral.Spectra`."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
@@ -7,7 +7,6 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.signal import find_peaks
 
-from .likelihood import noise_floor
 
 PROMINENCE = 10.0
 """A line must rise this factor above the valleys around it (noise scatter of a Welch estimate
@@ -47,6 +46,15 @@ class Line:
 
     def as_dict(self):
         return asdict(self)
+
+
+def noise_floor(spectra, quantile: float = 0.1) -> np.ndarray:
+    """Per-channel white-noise level [scaled units^2 per bin of E|X|^2] from the quietest bins: the
+    ``quantile`` of the auto-spectra divided by that quantile of their Gamma(nu, 1/nu) scatter
+    (assumes that at least that share of the band is sensor noise)."""
+    from scipy.stats import gamma
+    diag = np.einsum("bii->bi", spectra.P).real
+    return np.quantile(diag, quantile, axis=0) / gamma.ppf(quantile, spectra.nu, scale=1.0 / spectra.nu)
 
 
 def _interp_peak(y, k):

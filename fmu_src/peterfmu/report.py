@@ -5,10 +5,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .compare import model_spectra
-
 
 def _psd_plot(problem, comparisons, labels, path):
+    """Per channel: the record's PSD (left) and the innovations' spectrum of each model over that of
+    white innovations (right: 1 where the model explains the record)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -16,17 +16,18 @@ def _psd_plot(problem, comparisons, labels, path):
     s = problem.spectra
     nc = len(problem.channels)
     fig, axes = plt.subplots(nc, 2, figsize=(12, 2.2 * nc), squeeze=False, sharex=True)
-    models = [np.einsum("bii->bi", model_spectra(problem, c.fit)[0]).real for c in comparisons]
+    conv = 2.0 / (s.fs * 3.0 * s.nperseg / 8.0)  # E|X|^2 -> one-sided PSD (Hann)
     for i, ch in enumerate(problem.channels):
-        conv = 2.0 * s.scale[i] ** 2 / (s.fs * s.window_power)
         ax, res = axes[i]
-        ax.loglog(s.freqs, s.P[:, i, i].real * conv, color="0.6", lw=0.8, label="measured")
-        for m, lab in zip(models, labels):
-            ax.loglog(s.freqs, m[:, i] * conv, lw=0.9, label=lab)
-            res.semilogx(s.freqs, 10 * np.log10(s.P[:, i, i].real / m[:, i]), lw=0.6, label=lab)
+        ax.loglog(s.freqs, s.P[:, i, i].real * conv, color="0.4", lw=0.8, label="measured")
+        for cmp, lab in zip(comparisons, labels):
+            sp = cmp.spectra
+            res.loglog(sp.freqs, sp.P[:, i, i].real / (3.0 * sp.nperseg / 8.0), lw=0.6, label=lab)
+        for ln in problem.lines:
+            ax.axvline(ln.frequency_hz, color="r", lw=0.3, alpha=0.5)
         ax.set_ylabel(f"{ch} PSD")
-        res.set_ylabel(f"{ch} data/model [dB]")
-        res.axhline(0, color="k", lw=0.5)
+        res.set_ylabel(f"{ch} innovations / white")
+        res.axhline(1, color="k", lw=0.5)
     axes[0, 0].legend(fontsize=7)
     axes[0, 1].legend(fontsize=7)
     axes[-1, 0].set_xlabel("frequency [Hz]")
@@ -52,44 +53,62 @@ def _error_plot(labels, errors, path):
     plt.close(fig)
 
 
-def _lines_table(comparison):
-    out = ["| data line [Hz] | +- [Hz] | FWHM [Hz] | channels |", "|---|---|---|---|"]
+def lines_table(comparison):
+    """The record's lines with the model's error at each (Markdown table) and what is unexplained."""
+    out = ["| record line [Hz] | channels | error | worst channel |", "|---|---|---|---|"]
     for ln in comparison.lines:
-        out.append(f"| {ln.frequency_hz:.7g} | {ln.sigma_hz:.2g} | {ln.fwhm_hz:.3g} | {', '.join(ln.channels)} |")
-    out += ["", "| model mode [Hz] | channels where it stands out |", "|---|---|"]
+        worst = max(ln.by_channel, key=ln.by_channel.get)
+        out.append(f"| {ln.frequency_hz:.7g} | {', '.join(ln.channels)} | {ln.error:.3g} | "
+                   f"{worst} ({ln.by_channel[worst]:.3g}) |")
+    out += [f"| continuum | | {comparison.continuum:.3g} | |", "",
+            "| model mode [Hz] | name |", "|---|---|"]
     for m in comparison.modes:
-        seen = m.get("apparent_hz", m["frequency_hz"])
-        at = f" (seen at {seen:.7g}, aliased)" if abs(seen - m["frequency_hz"]) > 1e-9 * m["frequency_hz"] else ""
-        out.append(f"| {m['frequency_hz']:.7g}{at} | {', '.join(m['channels']) or '(not excited)'} |")
+        out.append(f"| {m['frequency_hz']:.7g} | {m['name']} |")
     out += [""]
-    if comparison.mismatches:
-        out += ["| mismatch | at [Hz] | channels | detail |", "|---|---|---|---|"]
-        for mm in comparison.mismatches:
-            out.append(f"| {mm.kind} | {mm.frequency_hz:.7g} | {', '.join(mm.channels)} | {mm.detail} |")
+    if comparison.unexplained:
+        out += ["| unexplained [Hz] | channels | |", "|---|---|---|"]
+        for u in comparison.unexplained:
+            out.append(f"| {u['frequency_hz']:.7g} | {', '.join(u['channels'])} | {u['kind']} |")
     else:
-        out.append("No mismatch: every line of the data is where the model puts it, in the channels it puts it.")
+        out.append("Nothing unexplained: the innovations show none of the record's lines and no line of their own.")
     return out
 
 
-def _breakdown(comparison):
-    bands = list(next(iter(comparison.by_channel.values())))
-    out = ["| channel | " + " | ".join(bands) + " |", "|---" * (len(bands) + 1) + "|"]
-    for ch, row in comparison.by_channel.items():
-        out.append(f"| {ch} | " + " | ".join(f"{row[b]:.3g}" for b in bands) + " |")
+def breakdown(comparison):
+    """Error and innovations' whiteness per channel (Markdown table)."""
+    out = ["| channel | error | innovation variance | Ljung-Box (20 lags) | p |", "|---|---|---|---|---|"]
+    for ch, err in comparison.by_channel.items():
+        w = comparison.whiteness[ch]
+        out.append(f"| {ch} | {err:.3g} | {w['variance']:.4g} | {w['ljung_box']:.4g} | {w['p_value']:.3g} |")
+    return out
+
+
+def _check_folder(out_dir) -> Path:
+    from .parameters import ParameterError
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ParameterError(f"--report {str(out)!r} is a file: allowed a folder (it is created if missing)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ParameterError(f"--report {str(out)!r} cannot be created ({e.strerror}): allowed a writable folder") \
+            from None
     return out
 
 
 def write_compare_report(problem, comparison, out_dir, title="peterfmu compare") -> Path:
     """report.md + spectra.png for one comparison."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _check_folder(out_dir)
     _psd_plot(problem, [comparison], ["model"], out / "spectra.png")
+    fit = comparison.fit
     md = [f"# {title}", "", f"Record: `{problem.m.path}`, {problem.m.duration:g} s at {problem.m.fs:g} Hz; "
-          f"Welch {problem.spectra.nseg} segments of {problem.spectra.nperseg / problem.m.fs:g} s.", "",
-          f"**Error {comparison.error:.4g}** (about 1 when the model explains the record to its noise).", "",
-          "Fitted: " + (", ".join(f"`{k}` = {v:.6g}" for k, v in comparison.fit.parameters.items()) or "nuisance only"),
-          "", "## Where it fails", "", *_lines_table(comparison), "", "## Error per channel and band", "",
-          *_breakdown(comparison), "", "## Spectra", "", "![spectra](spectra.png)", ""]
+          f"lines from Welch spectra of {problem.spectra.nseg} segments of "
+          f"{problem.spectra.nperseg / problem.m.fs:g} s.", "",
+          f"**Error {comparison.error:.4g}** (about 1 when the model explains the record to its noise); "
+          f"log L {fit.loglike:.10g} (exact, Kalman filter).", "",
+          "Noise levels: " + ", ".join(f"`{k}` = {v:.4g}" for k, v in fit.levels.items()),
+          "", "## Where it fails", "", *lines_table(comparison), "", "## Error and whiteness per channel", "",
+          *breakdown(comparison), "", "## Spectra", "", "![spectra](spectra.png)", ""]
     path = out / "report.md"
     path.write_text("\n".join(md))
     return path
@@ -98,8 +117,7 @@ def write_compare_report(problem, comparison, out_dir, title="peterfmu compare")
 def write_diagnosis_report(diagnosis, out_dir) -> Path:
     """report.md + spectra.png + error.png: the error falling step by step."""
     from .diagnose import format_diagnosis
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _check_folder(out_dir)
     pb = diagnosis.problem
     labels = ["baseline"] + [f"+ {s.name}" for s in diagnosis.selected]
     errors = [diagnosis.baseline.error] + [s.error for s in diagnosis.selected]
@@ -107,11 +125,12 @@ def write_diagnosis_report(diagnosis, out_dir) -> Path:
     _error_plot(labels, errors, out / "error.png")
     md = [f"# peterfmu diagnose ({diagnosis.model}, {diagnosis.convention})", "", "```",
           format_diagnosis(diagnosis), "```", "", "## The error step by step", "", "![error](error.png)", "",
-          "## Measured and model spectra before and after each selected effect", "",
-          "Left: PSD per channel; right: measured/model in dB (0 dB: explained).", "", "![spectra](spectra.png)", ""]
+          "## The record's spectra and each model's innovations", "",
+          "Left: PSD per channel (record lines marked); right: the innovations' spectrum over that of white "
+          "innovations (1: explained).", "", "![spectra](spectra.png)", ""]
     for lab, cmp in zip(labels, diagnosis.comparisons):
-        md += [f"## {lab}: where it fails", "", *_lines_table(cmp), "", "Error per channel and band:", "",
-               *_breakdown(cmp), ""]
+        md += [f"## {lab}: where it fails", "", *lines_table(cmp), "", "Error and whiteness per channel:", "",
+               *breakdown(cmp), ""]
     path = out / "report.md"
     path.write_text("\n".join(md))
     return path

@@ -63,39 +63,42 @@ def replay(path=DATA, report="validation/report/story", workers=None, say=print)
     """The story: the ideal model against the record (where it fails), then the diagnosis in the
     consistent model and under the paper's eq. (1), each with a report, and the checks of
     :func:`story_checks`. Returns the three results and the checks."""
-    from .compare import compare
     from .diagnose import diagnose, format_diagnosis
+    from .exact import Problem
     from .measurement import read_measurement
     from .report import write_diagnosis_report
+    from .residuals import compare_fit
 
     m = read_measurement(path)
     report = Path(report)
-    ideal = compare(m)
+    pb = Problem(m, threads=workers)
+    ideal = compare_fit(pb, pb.fit())
     say(f"ideal model: error {ideal.error:.3g}; where it fails:")
-    for mm in ideal.mismatches:
-        say(f"  {mm.kind:<16} {mm.frequency_hz:9.5f} Hz  {','.join(mm.channels):<12} {mm.detail}")
-    out = {"ideal": ideal}
+    for u in ideal.unexplained:
+        say(f"  {u['frequency_hz']:9.5f} Hz  {','.join(u['channels']):<16} {u['kind']}")
+    out = {"ideal": ideal, "lines": pb.lines}
     for label, overrides in (("consistent", {}), ("paper_eq1", {"paper_eq1": True})):
         say(f"\n-- diagnosis, {'the consistent model' if not overrides else 'the paper eq. (1)'} --")
         d = diagnose(m, overrides=overrides, workers=workers)
         say(format_diagnosis(d))
         say(f"report: {write_diagnosis_report(d, report / label)}")
         out[label] = d
-    out["checks"] = story_checks(out["ideal"], out["consistent"], out["paper_eq1"])
+    out["checks"] = story_checks(out["ideal"], out["lines"], out["consistent"], out["paper_eq1"])
     say("\n-- the story, checked --")
     for text, ok in out["checks"]:
         say(f"  {'ok  ' if ok else 'FAIL'} {text}")
     return out
 
 
-def story_checks(ideal, consistent, paper):
-    """What the replay must show (issue #5, item 8), as (statement, holds) pairs."""
-    swing = [ln for ln in ideal.lines if 0.3 < ln.frequency_hz < 1.0]
-    kinds = {(mm.kind, c) for mm in ideal.mismatches if 0.3 < mm.frequency_hz < 1.0 for c in mm.channels}
-    failed = {c for _, c in kinds}
+def story_checks(ideal, lines, consistent, paper):
+    """What the replay must show, as (statement, holds) pairs: ``ideal`` is the ideal model's
+    comparison, ``lines`` the record's lines, ``consistent`` and ``paper`` the two diagnoses."""
+    swing = [ln for ln in lines if 0.3 < ln.frequency_hz < 1.0]
+    failed = {c for u in ideal.unexplained if 0.3 < u["frequency_hz"] < 1.0 for c in u["channels"]}
     checks = [("the data show a swing doublet", len(swing) == 2),
               ("the data show the swing in z and phi", all({"z", "phi"} <= set(ln.channels) for ln in swing)),
-              ("the ideal model lacks one line of the doublet", any(k == "missing line" for k, _ in kinds)),
+              ("the ideal model leaves the doublet unexplained",
+               sum(1 for u in ideal.unexplained if 0.3 < u["frequency_hz"] < 1.0) >= 1),
               ("the ideal model fails the swing in z and in phi", {"z", "phi"} <= failed)]
     mis = next((s for s in paper.selected if s.name == "misalignment"), None)
     checks.append(("under eq. (1) the diagnosis selects misalignment", mis is not None))

@@ -10,7 +10,8 @@
  *      beta, and sums S = sum E' F^-1 E, s = sum E' F^-1 v (E = C Am + D);
  *   2. the start folded in, once its block of S is well conditioned: its posterior given the
  *      offsets (a Schur complement) goes into the state, the offsets stay augmented;
- *   3. steady state, once P is within tol of the Riccati solution Pinf: constant gain, no covariance
+ *   3. steady state, once P is close to the Riccati solution Pinf (tol bounds the change in log L):
+ *      constant gain, no covariance
  *      update; the offsets' sums over a stretch of it in closed form at its end (flush_offsets,
  *      from the stretch's standardized innovations kept in lvbuf, N x p). A sample with a missing
  *      channel returns to phase 2 from Pinf.
@@ -409,7 +410,8 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
     double logdet = 0.0, quad = 0.0, ldinf = 0.0;
     long n_obs = 0, k_fold = -1, k_steady = -1, k0 = 0, nseg = 0;
     int lo = 0;            /* first diffuse column still augmented */
-    int steady = 0, have_inf = 0, have_off = 0, status = 0;
+    int steady = 0, have_inf = 0, have_off = 0, have_finf = 0, status = 0;
+    double finf[64];
 
     for (int k = 0; k < N && !status; k++) {
         const double *yk = y + (size_t)k * p;
@@ -557,13 +559,32 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                 k_fold = k;
             }
         }
-        if ((lo > 0 || d1 == 0) && Pinf && m == p) {
-            int close = 1;
-            for (int i = 0; i < n && close; i++)
-                for (int j = 0; j <= i; j++) {
-                    double scale = sqrt(fabs(Pinf[i * n + i] * Pinf[j * n + j]));
-                    if (fabs(P[i * n + j] - Pinf[i * n + j]) > tol * scale) { close = 0; break; }
+        if ((lo > 0 || d1 == 0) && Pinf && m == p && (k % 4 == 0)) {
+            /* close enough when what is left of the record, (N - k) sum_c |C (P - Pinf) C'|_cc / Finf_cc,
+             * is below tol: a bound on what the steady gain changes in log L. (An elementwise test on P
+             * waits for directions the noise barely drives, whose P decays as 1/k, to reach their tiny
+             * steady value: never, in a record whose forcing is weak.) */
+            if (!have_finf) {
+                for (int r = 0; r < p; r++) {
+                    double t = R[r];
+                    for (int i = 0; i < n; i++)
+                        for (int j = 0; j < n; j++) t += C[(size_t)r * n + i] * Pinf[(size_t)i * n + j] * C[(size_t)r * n + j];
+                    finf[r] = t;
                 }
+                have_finf = 1;
+            }
+            double gap = 0.0;
+            for (int r = 0; r < p; r++) {
+                const double *cr = C + (size_t)r * n;
+                double t = 0.0;
+                for (int i = 0; i < n; i++) {
+                    double u = 0.0;
+                    for (int j = 0; j < n; j++) u += (P[(size_t)i * n + j] - Pinf[(size_t)i * n + j]) * cr[j];
+                    t += cr[i] * u;
+                }
+                gap += fabs(t) / finf[r];
+            }
+            int close = gap * (double)(N - k) <= tol;
             if (close) {
                 if (!have_inf) {
                     if (!steady_gain(n, p, A, C, R, Pinf, G, Linf, AG, &ldinf, sdinf)) { status = k + 1; break; }

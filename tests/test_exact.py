@@ -1,0 +1,271 @@
+"""Fits and diagnoses on the exact likelihood (peterfmu.exact, peterfmu.fitting, peterfmu.diagnose):
+unbiased estimates with honest sigmas, hidden effects found, nothing found where nothing is hidden,
+also on records of a truth model written here, apart from the project's model."""
+import math
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from peterfmu.diagnose import diagnose
+from peterfmu.effects import resolve
+from peterfmu.exact import NoiseSpec, Problem, identifiable_inputs
+from peterfmu.fitting import fit
+from peterfmu.measurement import Measurement
+from peterfmu.model import OUTPUTS, assemble
+from peterfmu.residuals import compare_fit
+from peterfmu.synth import as_measurement, synthesize
+
+RING = {"theta_start": 1e-5, "eta_start": -5e-6, "phi_start": 1e-4}
+"""A ringing start (rad): the lines carry a coherent part through the whole record."""
+
+
+def record(effects=(), values=None, duration=3600.0, fs=2.0, seed=1, model="single", ring=True, **kw):
+    v = {**(RING if ring else {}), **(values or {})}
+    return as_measurement(synthesize(model, v, resolve(effects), duration=duration, fs=fs, seed=seed, **kw))
+
+
+def test_identifiable_inputs_of_the_two_pendulums():
+    """In the 1-DoF pendulum tau_x drives theta exactly as F_y does and tau_y eta as F_x: four forcings
+    are told apart; in the 2-DoF pendulum a force on the TM also moves the crossbar, a torque does
+    not, so all six are."""
+    assert identifiable_inputs(assemble("single")) == ("F_x", "F_y", "F_z", "tau_z")
+    assert identifiable_inputs(assemble("double")) == ("F_x", "F_y", "F_z", "tau_x", "tau_y", "tau_z")
+
+
+def test_the_true_model_fits_the_noise_levels_it_was_made_with():
+    """synth's levels (DEFAULT_FORCE_ASD, DEFAULT_SENSOR_ASD) come back within 5 % from 2 h at 4 Hz
+    (each is known to ~1 % there), and the error of the fitted true model is about 1 (0.7-1.5)."""
+    m = record(duration=7200.0, fs=4.0, seed=4)
+    pb = Problem(m)
+    f = pb.fit()
+    truth = {"sensor_x": 1e-9, "sensor_y": 1e-9, "sensor_z": 1e-9, "sensor_theta": 1e-8, "sensor_eta": 1e-8,
+             "sensor_phi": 1e-8, "force_F_x": 3e-10, "force_F_y": 3e-10, "force_F_z": 3e-9, "force_tau_z": 1e-13}
+    for k, v in truth.items():
+        assert f.levels[k] == pytest.approx(v, rel=0.05), k
+    assert 0.7 < compare_fit(pb, f).error < 1.5
+
+
+def _pulls(effects, values, names, seeds, **kw):
+    est, sig = [], []
+    for seed in seeds:
+        r = fit(record(effects, values, seed=seed, **kw), effects)
+        est.append([r.values[n] for n in names])
+        sig.append([r.errors[n] for n in names])
+    est, sig = np.array(est), np.array(sig)
+    truth = np.array([values[n] for n in names])
+    return (est - truth) / sig, est, sig
+
+
+def test_pulls_of_the_anisotropy_have_unit_width_and_the_sigmas_equal_the_scatter():
+    """Swing anisotropy eps = 0.02 along 0.3 rad hidden in 1 h at 2 Hz with a ringing start, eight
+    seeds: the pulls of eps and alpha (16 together) have mean within +-0.3 and width 0.7-1.3; the
+    stated sigma equals the RMS error over the seeds within 30 % (the exact likelihood's
+    observed information; the Whittle fit's sigmas were 10-100 times too large)."""
+    values = {"aniso_eps": 0.02, "aniso_alpha": 0.3}
+    pulls, est, sig = _pulls(("swing_anisotropy",), values, ["aniso_eps", "aniso_alpha"], range(100, 108))
+    assert abs(pulls.mean()) < 0.3
+    assert 0.7 < pulls.std(ddof=1) < 1.3
+    rms = np.sqrt(np.mean((est - np.array([0.02, 0.3])) ** 2, axis=0))
+    assert np.all(np.abs(sig.mean(axis=0) / rms - 1) < 0.3)
+
+
+def test_pulls_of_a_noise_driven_swing_loss_have_unit_width():
+    """loss_swing = 0.005 (Q = 200) hidden in 1 h at 2 Hz records without a ringing start (the line
+    is driven by the noise alone), six seeds: mean pull within +-0.3 (with six pulls the mean's own
+    scatter is 0.4: within 0.5 here), width 0.7-1.3 of the sample standard deviation's band at six
+    (0.55-1.45), sigma vs RMS error within 30 %."""
+    values = {"loss_swing": 0.005}
+    pulls, est, sig = _pulls(("damping",), values, ["loss_swing"], range(200, 206), ring=False)
+    assert abs(pulls.mean()) < 0.5
+    assert 0.55 < pulls.std(ddof=1) < 1.45
+    rms = np.sqrt(np.mean((est[:, 0] - 0.005) ** 2))
+    assert abs(sig[:, 0].mean() / rms - 1) < 0.3
+
+
+def test_fit_json_has_a_correlation_matrix_and_names_what_is_not_constrained():
+    """The correlation matrix has a unit diagonal and entries in [-1, 1]; the swing loss hidden
+    (0.01) comes back within 4 sigma; the torsion's loss, whose line (2.2 mHz, width 2.2 mHz x loss)
+    is far narrower than the resolution of 1 h, is named (held at its bound of zero or not
+    constrained) and has no sigma; the bounce's, seen at its alias, is consistent with zero."""
+    m = record(("damping",), {"loss_swing": 0.01}, seed=3)
+    r = fit(m, ("damping",))
+    j = r.as_json()
+    c = np.array([[np.nan if v is None else v for v in row] for row in j["correlation"]["matrix"]])
+    ok = np.isfinite(np.diag(c))
+    assert np.all(np.diag(c)[ok] == 1.0) and np.all(np.abs(c[np.isfinite(c)]) <= 1.0)
+    sw = j["parameters"]["loss_swing"]
+    assert sw["sigma"] is not None and abs(sw["value"] - 0.01) < 4 * sw["sigma"]
+    assert "loss_torsion" in set(j["unconstrained"]) | set(j["held_at_bound"])
+    assert j["parameters"]["loss_torsion"]["sigma"] is None
+    b = j["parameters"]["loss_bounce"]
+    assert b["sigma"] is None or b["value"] < 3 * b["sigma"]
+
+
+@pytest.mark.parametrize("seed,fs", [(301, 2.0), (302, 4.0)])
+def test_null_single_records_select_nothing(seed, fs):
+    """Nothing hidden, 2 h (rates 2 and 4 Hz): the diagnosis over the whole catalogue selects
+    nothing at its stated family-wise rate of 1 % per step, and the error is about 1."""
+    d = diagnose(record(duration=7200.0, fs=fs, seed=seed))
+    assert [s.name for s in d.selected] == []
+    assert d.baseline.error < 1.5
+
+
+HIDDEN = {  # effect or re-estimate: (effects, values, parameter checked)
+    "swing_anisotropy": (("swing_anisotropy",), {"aniso_eps": 0.01, "aniso_alpha": -0.4}, "aniso_eps"),
+    "damping": (("damping",), {"loss_swing": 1 / 300}, "loss_swing"),
+    "sensor_crosstalk": (("sensor_crosstalk",), {"xtalk_ry": 0.01}, "xtalk_ry"),
+    "lever_coupling": (("lever_coupling",), {"lever_kx": 3.0}, "lever_kx"),
+    "kappa_t": ((), {"kappa_t": 6.77e-9 * 1.2}, "kappa_t"),
+}
+
+
+@pytest.mark.parametrize("name", list(HIDDEN))
+def test_a_hidden_effect_is_named_first_fitted_within_3_sigma_and_the_error_falls_to_about_1(name):
+    """Each catalogue effect hidden in 2 h at 2 Hz (a 20 % stiffer torsion fibre among them): the
+    diagnosis over the whole catalogue names it first, its parameter is within 3 sigma of the
+    truth, and the error falls to about 1 (below 1.5) from a baseline at least 10 % higher."""
+    effects, values, par = HIDDEN[name]
+    d = diagnose(record(effects, values, duration=7200.0, seed=400))
+    assert d.selected and d.selected[0].name == name
+    first = d.selected[0] if len(d.selected) == 1 else d.selected[-1]
+    assert abs(first.parameters[par] - values[par]) < 3 * first.sigmas[par]
+    assert d.selected[-1].error < 1.5
+    assert d.baseline.error > 1.1 * d.selected[-1].error
+
+
+def test_two_effects_hidden_together_are_both_found():
+    """Swing anisotropy and lever coupling together (2 h at 2 Hz): both selected, the error about 1."""
+    d = diagnose(record(("swing_anisotropy", "lever_coupling"),
+                        {"aniso_eps": 0.01, "aniso_alpha": 0.5, "lever_kx": 3.0}, duration=7200.0, seed=401),
+                 names=["swing_anisotropy", "lever_coupling", "sensor_crosstalk", "kappa_t", "damping"])
+    assert {"swing_anisotropy", "lever_coupling"} <= {s.name for s in d.selected}
+    assert d.selected[-1].error < 1.5
+
+
+def test_double_pendulum_anisotropy_is_found():
+    """The 2-DoF pendulum (forces on the TM drive every mode together), the TM's swing stiffer by 2 %
+    along 30 degrees, 1 h at 2 Hz: swing_anisotropy is named first, eps within 3 sigma."""
+    values = {"aniso_eps": 0.02, "aniso_alpha": math.radians(30), "theta_start": 1e-5, "eta_start": -5e-6}
+    m = as_measurement(synthesize("double", values, resolve(["swing_anisotropy"]), duration=3600.0, fs=2.0,
+                                  seed=500))
+    d = diagnose(m, "double", names=["swing_anisotropy", "sensor_crosstalk", "kappa_t", "a_kappa_t", "damping"])
+    assert d.selected and d.selected[0].name == "swing_anisotropy"
+    s = d.selected[0] if len(d.selected) == 1 else d.selected[-1]
+    assert abs(s.parameters["aniso_eps"] - 0.02) < 3 * s.sigmas["aniso_eps"]
+
+
+def truth_record(duration=7200.0, fs=2.0, seed=7, eps=0.015, alpha=0.4, red=True, drift=True, gaps=True):
+    """A record of the 1-DoF pendulum written here from the physics, not from peterfmu's assembly:
+    the swing as two oscillators along the principal axes of an anisotropic stiffness (the stiff one
+    along w = (sin alpha, -cos alpha) in (theta, eta), omega^2 (1 + eps)), the torsion and the bounce,
+    driven by white forces at the cube centre and a torque about the fibre, started ringing; the
+    readout x = -l_c eta, y = l_c theta, z = -delta with white noise, AR(1) readout noise (a 0.01 Hz
+    corner) and a random-walk drift per channel, and two gaps."""
+    rng = np.random.default_rng(seed)
+    m, I11, I33, l0, l1, kt, kb, g = 0.106, 2.76e-4, 3.71e-5, 0.65, 0.11, 6.77e-9, 299.6, 9.81
+    lcm = l0 + l1
+    Isw = I11 + m * lcm ** 2
+    ws2 = m * g * lcm / Isw
+    T = 1.0 / fs
+    n = int(duration * fs)
+    w = np.array([math.sin(alpha), -math.cos(alpha)])
+    u = np.array([math.cos(alpha), math.sin(alpha)])
+    # oscillators: (inertia, stiffness, start amplitude)
+    osc = [(Isw, ws2 * Isw * (1 + eps), 1e-5), (Isw, ws2 * Isw, 8e-6), (I33, kt, 1e-4), (m, kb, 0.0)]
+    Fasd, tasd = 3e-10, 1e-13
+    coords = np.zeros((n, 4))
+    for j, (inert, k, a0) in enumerate(osc):
+        A = np.array([[0.0, 1.0], [-k / inert, 0.0]])
+        Ad = expm(A * T)
+        # white generalized force (two-sided PSD q) over a sample: Q = int e^{As} b b' e^{A's} ds q
+        lever = lcm if j < 2 else 1.0
+        q = (Fasd * lever) ** 2 / 2 if j < 2 else ((tasd ** 2 / 2) if j == 2 else (3e-9) ** 2 / 2)
+        M = np.zeros((4, 4))
+        M[:2, :2] = -A * T
+        M[:2, 2:] = np.outer([0, 1 / inert], [0, 1 / inert]) * q * T
+        M[2:, 2:] = A.T * T
+        E = expm(M)
+        Qd = E[2:, 2:].T @ E[:2, 2:]
+        L = np.linalg.cholesky(0.5 * (Qd + Qd.T) + 1e-40 * np.eye(2))
+        x = np.array([a0, 0.0])
+        for i in range(n):
+            coords[i, j] = x[0]
+            x = Ad @ x + L @ rng.standard_normal(2)
+    qw, qu = coords[:, 0], coords[:, 1]
+    theta = qw * w[0] + qu * u[0]
+    eta = qw * w[1] + qu * u[1]
+    ch = np.column_stack([-lcm * eta, lcm * theta, -coords[:, 3], theta, eta, coords[:, 2]])
+    white = np.array([1e-9] * 3 + [1e-8] * 3) * math.sqrt(fs / 2)
+    ch = ch + rng.standard_normal(ch.shape) * white
+    if red:
+        a = math.exp(-2 * math.pi * 0.01 * T)
+        e = np.zeros(6)
+        for i in range(n):
+            e = a * e + rng.standard_normal(6) * white * 0.5
+            ch[i] += e
+    if drift:
+        ch += np.cumsum(rng.standard_normal(ch.shape) * white * 0.002, axis=0) + rng.standard_normal(6) * white * 10
+    if gaps:
+        ch[n // 4:n // 4 + 100] = np.nan
+        ch[n // 2:n // 2 + 30, 3] = np.nan
+    ok = np.isfinite(ch).all(axis=1)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(int), [0]])))
+    segs = [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+    return Measurement("<truth>", fs, 0.0, {c: ch[:, i] for i, c in enumerate(OUTPUTS)}, segs)
+
+
+def test_a_record_of_an_independent_truth_model_with_coloured_noise_drift_and_gaps():
+    """The hand-written truth of :func:`truth_record` (20 min at 2 Hz, the doublet split by 4.3 mHz,
+    five bins; anisotropy 0.015 along 0.4 rad,
+    forces at the cube centre, a ringing start, AR(1) readout noise and drifts, gaps): with the
+    readout noise modelled (an Ornstein-Uhlenbeck state per channel at the truth's corner, a drift),
+    the diagnosis names swing_anisotropy first, eps and alpha within 3
+    sigma of the truth, and the error ends about 1 (below 1.5)."""
+    m = truth_record(duration=1200.0)
+    d = diagnose(m, names=["swing_anisotropy", "sensor_crosstalk", "kappa_t", "damping"],
+                 noise=NoiseSpec(red_hz=(0.01,), drift=True))
+    assert d.selected and d.selected[0].name == "swing_anisotropy"
+    s = d.selected[0] if len(d.selected) == 1 else d.selected[-1]
+    assert abs(s.parameters["aniso_eps"] - 0.015) < 3 * s.sigmas["aniso_eps"]
+    assert abs(s.parameters["aniso_alpha"] - 0.4) < 3 * s.sigmas["aniso_alpha"]
+    assert d.selected[-1].error < 1.5
+
+
+def test_missing_theta_channel_still_finds_the_anisotropy():
+    """PETER lost theta: the diagnosis on x, y, z, eta, phi only still names swing_anisotropy first."""
+    syn = synthesize("single", {**RING, "aniso_eps": 0.02, "aniso_alpha": -0.2}, resolve(["swing_anisotropy"]),
+                     duration=3600.0, fs=2.0, seed=12)
+    m = as_measurement(syn, channels=("x", "y", "z", "eta", "phi"))
+    d = diagnose(m, names=["swing_anisotropy", "sensor_crosstalk", "kappa_t", "damping"])
+    assert d.selected and d.selected[0].name == "swing_anisotropy"
+
+
+def test_a_line_outside_the_catalogue_is_reported_unexplained_with_a_hint():
+    """An external 0.3 Hz disturbance in x (no mode there): it stays in the innovations of every model
+    and in the unexplained list, with a hint."""
+    m = record(seed=5)
+    t = np.arange(m.n) / m.fs
+    m.channels["x"] = m.channels["x"] + 2e-7 * np.sin(2 * np.pi * 0.3 * t)
+    d = diagnose(m, names=["swing_anisotropy", "sensor_crosstalk", "damping"])
+    near = [u for u in d.unexplained if abs(u["frequency_hz"] - 0.3) < 2e-3]
+    assert near and "x" in near[0]["channels"] and near[0]["hint"]
+
+
+def test_a_numerical_failure_is_reported_by_the_cli_without_a_traceback(tmp_path, capsys, monkeypatch):
+    """Should the filter ever lose definiteness, the shell user gets one line naming the command and
+    what to report, exit status 1, no traceback."""
+    import numpy.linalg
+
+    from peterfmu import exact
+    from peterfmu.cli import main
+    synthesize(duration=600.0, fs=2.0, seed=1).to_csv(tmp_path / "r.csv")
+
+    def broken(*args, **kwargs):
+        raise numpy.linalg.LinAlgError("Matrix is not positive definite")
+    monkeypatch.setattr(exact.Problem, "fit", broken)
+    monkeypatch.delenv("PETERFMU_TRACEBACK", raising=False)
+    assert main(["compare", str(tmp_path / "r.csv")]) == 1
+    err = capsys.readouterr().err
+    assert "peterfmu compare: error: numerical failure (Matrix is not positive definite)" in err
+    assert "Traceback" not in err
