@@ -15,3 +15,14 @@ def fmu_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("fmus")
     build_fmus(out)
     return out
+
+
+@pytest.fixture(autouse=True)
+def _catalogue_as_shipped():
+    """An --effect-file loaded by one test registers its effects in the catalogue; the next test sees
+    the catalogue as shipped (a user's electrostatic spring is exactly degenerate with kappa_t)."""
+    from peterfmu.effects import CATALOGUE
+    saved = dict(CATALOGUE)
+    yield
+    CATALOGUE.clear()
+    CATALOGUE.update(saved)

@@ -6,9 +6,8 @@ import pytest
 
 from peterfmu.cli import main
 
-SYNTH = ["--duration", "7200", "--fs", "2", "--seed", "7", "--set", "theta_start=3e-5", "--set", "eta_start=-2e-5",
-         "--set", "phi_start=2e-4", "--set", "theta_dot_start=4e-5",
-         "--force-asd", "3e-11", "3e-11", "1e-12", "1e-14", "1e-14", "1e-14"]
+SYNTH = ["--duration", "3600", "--fs", "2", "--seed", "7", "--set", "theta_start=3e-5", "--set", "eta_start=-2e-5",
+         "--set", "phi_start=2e-4", "--set", "theta_dot_start=4e-5"]
 
 
 @pytest.fixture(scope="module")
@@ -20,10 +19,10 @@ def doublet_csv(tmp_path_factory):
 
 
 def test_synth_writes_the_csv_contract(doublet_csv):
-    """Header time + the six observables, 14400 rows (2 h at 2 Hz)."""
+    """Header time + the six observables, 7200 rows (1 h at 2 Hz)."""
     lines = doublet_csv.read_text().splitlines()
     assert lines[0] == "time,x,y,z,theta,eta,phi"
-    assert len(lines) == 1 + 14400
+    assert len(lines) == 1 + 7200
 
 
 def test_synth_writes_the_channels_asked_for_and_refuses_unknown_or_repeated_ones(tmp_path, capsys):
@@ -83,7 +82,7 @@ def test_fit_json_reports_sigmas_correlation_noise_and_whiteness(doublet_csv, ca
      r"parameter aniso_eps = 2.0 \[1\] is out of range: allowed \[0, 0.5\]"),
     (["synth", "x.csv", "--fs", "0"], r"--fs 0.0: allowed a positive number"),
     (["fit", "{data}"], r"nothing to fit"),
-    (["diagnose", "{data}", "--segment", "9000"], r"--segment 9000.0 s: allowed 8 to 7200 s for this record"),
+    (["diagnose", "{data}", "--segment", "9000"], r"--segment 9000.0 s: allowed 8 to 3600 s for this record"),
     (["compare", "{data}", "--segment", "-1"], r"--segment -1.0: allowed a length in seconds >= 0"),
     (["compare", "{data}", "--noise", "pink"], r"--noise 'pink': pink unknown; allowed white, red, drift"),
 ])

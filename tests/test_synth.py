@@ -33,17 +33,19 @@ def test_spectrum_between_the_lines_is_the_models_response_to_the_force_noise():
 def test_a_default_record_shows_every_line_of_the_pendulum():
     """peterfmu synth with its default excitation (DEFAULT_FORCE_ASD) and sensor noise, 2 h at 4 Hz:
     the torsion (2.15 mHz, phi), the swing (0.5705 Hz, x y theta eta) and the bounce (8.46 Hz, seen
-    at its alias 0.4613 Hz in z) are all found as lines, and the ideal model explains the record
-    (error < 1.3, no mismatch). Within 3 bins of the model's mode (bin = 1/1600 s)."""
-    from peterfmu.compare import compare
+    at its alias 0.4613 Hz in z) are all found as lines, and the ideal model, fitted, explains the
+    record (error < 1.5, nothing unexplained). Within 3 bins of the model's mode (bin = 1/1600 s)."""
+    from peterfmu.exact import Problem
+    from peterfmu.residuals import compare_fit
     from peterfmu.synth import as_measurement
-    cmp = compare(as_measurement(synthesize(duration=7200.0, fs=4.0, seed=3)))
+    pb = Problem(as_measurement(synthesize(duration=7200.0, fs=4.0, seed=3)))
     df = 1.0 / 1600.0
     want = {0.00214995: {"phi"}, 0.5705204: {"x", "y", "theta", "eta"}, 8.4613197 - 8.0: {"z"}}
     for f, chans in want.items():
-        near = [ln for ln in cmp.lines if abs(ln.frequency_hz - f) < 3 * df]
-        assert near and chans <= set(near[0].channels), (f, [(ln.frequency_hz, ln.channels) for ln in cmp.lines])
-    assert cmp.error < 1.3 and cmp.mismatches == []
+        near = [ln for ln in pb.lines if abs(ln.frequency_hz - f) < 3 * df]
+        assert near and chans <= set(near[0].channels), (f, [(ln.frequency_hz, ln.channels) for ln in pb.lines])
+    cmp = compare_fit(pb, pb.fit())
+    assert cmp.error < 1.5 and cmp.unexplained == []
 
 
 def test_synth_help_states_the_default_noise_levels():

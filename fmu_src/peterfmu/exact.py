@@ -599,7 +599,8 @@ class Problem:
         for i, n in enumerate(names):
             if i < len(fit.names):
                 lo, hi = bounds[i]
-                if free[i] and np.isfinite(hi - lo) and np.sqrt(cov[i, i]) > (hi - lo):
+                # (a negative variance: the information is not definite there, nothing is known)
+                if free[i] and np.isfinite(hi - lo) and not (0.0 <= cov[i, i] <= (hi - lo) ** 2):
                     unconstrained.append(n)
                 elif not free[i] and not held[i]:
                     unconstrained.append(n)
