@@ -557,13 +557,17 @@ class Problem:
                 diag[(i, si)] = v
         for i in range(k):
             H[i, i] = (diag[(i, 1)] + diag[(i, -1)] - 2 * f0) / h[i] ** 2
-        acc = {}
-        vals = [v if np.isfinite(v) else np.nan for v in vals]
+        # cross terms: the mean of the one-quadrant estimates s_i s_j (f(s_i, s_j) - f(s_i, 0) - f(0, s_j)
+        # + f0) / (h_i h_j) that are valid (a probe beyond the model's validity drops its quadrant)
+        quads = {}
         for (i, j, si, sj), v in zip(index, vals):
             if i != j:
-                acc[(i, j)] = acc.get((i, j), 0.0) + si * sj * v
-        for (i, j), v in acc.items():
-            H[i, j] = H[j, i] = v / (4 * h[i] * h[j])
+                q = si * sj * (v - diag[(i, si)] - diag[(j, sj)] + f0) / (h[i] * h[j])
+                if np.isfinite(q):
+                    quads.setdefault((i, j), []).append(q)
+        for i in range(k):
+            for j in range(i + 1, k):
+                H[i, j] = H[j, i] = float(np.mean(quads[(i, j)])) if (i, j) in quads else np.nan
         info = -H
         free = ~held & np.isfinite(np.diag(info)) & (np.diag(info) > 0)
         cov = np.full((k, k), np.nan)
