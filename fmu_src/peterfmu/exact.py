@@ -562,7 +562,8 @@ class Problem:
         quads = {}
         for (i, j, si, sj), v in zip(index, vals):
             if i != j:
-                q = si * sj * (v - diag[(i, si)] - diag[(j, sj)] + f0) / (h[i] * h[j])
+                with np.errstate(invalid="ignore"):  # (-inf - -inf beyond a bound: dropped below)
+                    q = si * sj * (v - diag[(i, si)] - diag[(j, sj)] + f0) / (h[i] * h[j])
                 if np.isfinite(q):
                     quads.setdefault((i, j), []).append(q)
         for i in range(k):
