@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .model import INPUTS, OUTPUTS
+from .model import OUTPUTS
 from .statespace import zoh
 
 

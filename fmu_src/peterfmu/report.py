@@ -3,8 +3,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 
 def _psd_plot(problem, comparisons, labels, path):
     """Per channel: the record's PSD (left) and the innovations' spectrum of each model over that of
