@@ -22,7 +22,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from .candidates import EXACTLY_DEGENERATE, candidate, candidates
-from .exact import FitError, NoiseSpec, Problem
+from .exact import FitError, NoiseSpec, Problem, guarded
 from .parameters import ParameterError
 from .residuals import compare_fit
 from .spectral import apparent_hz
@@ -155,14 +155,7 @@ def score_statistic(pb: Problem, effects, names, params, levels) -> float:
     x0 = np.array([params[n] for n in names], float)
     bounds = [pb.bounds(effects, n) for n in names]
 
-    def f(x):
-        if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
-            return -np.inf
-        try:
-            return pb.profile(effects, {**params, **dict(zip(names, x))}, levels)[0]
-        except (ParameterError, np.linalg.LinAlgError, ValueError):
-            return -np.inf
-
+    f = guarded(lambda x: pb.profile(effects, {**params, **dict(zip(names, x))}, levels)[0], bounds)
     f0 = f(x0)
     h = pb._scales(f, x0, bounds, f0)
     k = len(x0)

@@ -43,6 +43,23 @@ LEVEL_RANGE = 1e3
 """How far a noise level may move from its start, each way, as a factor."""
 
 
+INVALID = (ParameterError, np.linalg.LinAlgError, FloatingPointError, ValueError, OverflowError)
+"""What a model raises where it is not valid (a parameter out of range, a singular filter)."""
+
+
+def guarded(fn, bounds):
+    """``fn(x)``, or -inf where ``x`` leaves ``bounds`` or the model is not valid there (:data:`INVALID`):
+    the log-likelihood as the searches, probes and differences see it."""
+    def f(x):
+        if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
+            return -np.inf
+        try:
+            return fn(x)
+        except INVALID:
+            return -np.inf
+    return f
+
+
 class FitError(RuntimeError):
     """A fit that could not be carried out (no valid model near the start, a singular filter)."""
 
@@ -335,9 +352,8 @@ class Problem:
                     levels[n] = 1e-3 * (min(vals) if vals else 1e-12)
         if self.noise_spec.drift:
             for c in self.channels:
-                j = self.channels.index(c)
                 levels[f"drift_{c}"] = 1e-3 * levels[f"sensor_{c}"] * self.fs ** 0.5
-        for k, fc in enumerate(self.noise_spec.red_hz):
+        for k in range(len(self.noise_spec.red_hz)):
             for c in self.channels:
                 levels[f"red{k}_{c}"] = levels[f"sensor_{c}"]
         return levels
@@ -418,13 +434,8 @@ class Problem:
                 x = g + u * steps
                 if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
                     return 1e30
-                p = {**params, **first, **dict(zip(keys, x))}
-                try:
-                    fm = self.mode_hz(effects, p)
-                except (ParameterError, np.linalg.LinAlgError, ValueError):
-                    return 1e30
-                d = np.array([np.min(np.abs(fm - ln.frequency_hz)) / self.spectra.df for ln in self.lines])
-                return float(np.sum(np.minimum(d, 3.0) ** 2))
+                v = self.line_mismatch(effects, {**params, **first, **dict(zip(keys, x))})
+                return v if np.isfinite(v) else 1e30
             r = minimize(f, np.zeros(len(keys)), method="Nelder-Mead",
                          options={"xatol": 1e-4, "fatol": 1e-6, "maxfev": 200 * len(keys), "initial_simplex":
                                   np.vstack([np.zeros(len(keys)), 0.5 * np.eye(len(keys))])})
@@ -471,15 +482,7 @@ class Problem:
                 lv[n] = math.exp(u)
             return p, lv
 
-        def f(x):
-            if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
-                return -np.inf
-            try:
-                p, lv = unpack(x)
-                return self.profile(effects, p, lv)[0]
-            except (ParameterError, np.linalg.LinAlgError, FloatingPointError, ValueError, OverflowError):
-                return -np.inf
-
+        f = guarded(lambda x: self.profile(effects, *unpack(x))[0], bounds)
         f0 = f(start)
         if not np.isfinite(f0):
             raise FitError(f"no valid model at the start of the fit of {', '.join(keys) or 'the noise'}")
@@ -518,14 +521,7 @@ class Problem:
         ``fit``, by central differences of log L with steps of half a standard error."""
         names, x, bounds = self.full_vector(fit)
 
-        def f(xx):
-            if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(xx, bounds)):
-                return -np.inf
-            try:
-                return self._at(fit, xx).value
-            except (ParameterError, np.linalg.LinAlgError, FloatingPointError, ValueError, OverflowError):
-                return -np.inf
-
+        f = guarded(lambda xx: self._at(fit, xx).value, bounds)
         f0 = f(x)
         h = 0.5 * self._scales(f, x, bounds, f0)
         k = len(x)
