@@ -80,7 +80,7 @@ def test_fit_json_reports_sigmas_correlation_noise_and_whiteness(doublet_csv, ca
     (["diagnose", "{data}", "--candidate", "wobble"], r"candidate 'wobble' is unknown for the single model"),
     (["synth", "x.csv", "--effect", "swing_anisotropy", "--set", "aniso_eps=2"],
      r"parameter aniso_eps = 2.0 \[1\] is out of range: allowed \[0, 0.5\]"),
-    (["synth", "x.csv", "--fs", "0"], r"--fs 0.0: allowed a positive number"),
+    (["synth", "x.csv", "--fs", "0"], r"fs 0.0 Hz: allowed a finite positive number"),
     (["fit", "{data}"], r"nothing to fit"),
     (["diagnose", "{data}", "--segment", "9000"], r"--segment 9000.0 s: allowed 8 to 3600 s for this record"),
     (["compare", "{data}", "--segment", "-1"], r"--segment -1.0: allowed a length in seconds >= 0"),

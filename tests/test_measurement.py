@@ -37,7 +37,7 @@ def test_fast_csv_reader_gives_loadtxts_numbers_bit_for_bit(tmp_path):
     m = read_measurement(path)
     np.testing.assert_array_equal(m.channels["x"], np.loadtxt(path, delimiter=",", skiprows=1)[:, 1])
     path.write_text(path.read_text() + "80.0\n")
-    with pytest.raises(DataError, match=r"not a table of numbers under the header"):
+    with pytest.raises(DataError, match=r"row 2001 has 1 cells under 2 names"):
         read_measurement(path)
 
 

@@ -16,6 +16,9 @@ def test_quick_validation_passes_every_case_and_writes_the_report(fmu_dir, tmp_p
     for png in ("sweep.png", "fig1.png", "fig4.png"):
         assert (tmp_path / png).stat().st_size > 10_000 and png in text
     assert "Which model to trust" in text
+    page = (tmp_path / "index.html").read_text()           # the same report as one page, figures embedded
+    body = page[page.index("</head>"):]                       # (Plotly.js itself holds such strings)
+    assert body.count("data:image/png;base64,") == text.count("\n![") == 3 and "Which model to trust" in body
 
 
 def test_a_wrong_expectation_fails_its_row():

@@ -153,7 +153,7 @@ def cmd_validate(args) -> int:
         mark = "ok  " if r.passed else "FAIL"
         print(f"{mark} {r.case}: {r.quantity}: expected {r.expected:.10g}, measured {r.measured:.10g}")
     print(f"{len(rep.rows) - len(rep.failures)} passed, {len(rep.failures)} failed; report: "
-          f"{args.report}/report.md")
+          f"{args.report}/report.md and index.html")
     return 1 if rep.failures else 0
 
 
@@ -196,14 +196,20 @@ def cmd_cosim(args) -> int:
 
 
 def _measurement(args):
+    """The record of ``args.data``; what was done to it (gaps segmented) said on stderr."""
     from .measurement import read_measurement
-    return read_measurement(args.data, gaps=args.gaps)
+    m = read_measurement(args.data, gaps=args.gaps)
+    if not getattr(args, "quiet", False):
+        for note in m.notes:
+            print(f"peterfmu {args.command}: note: {note}", file=sys.stderr)
+    return m
 
 
-def _overrides(args, effects=()):
-    """--set (table rows and the effects' own) and --paper-eq1 as a dict."""
-    from .effects import resolve
-    extra = tuple(r for e in resolve(effects) for r in e.params)
+def _overrides(args, effects=None):
+    """--set (table rows and the effects' own: of ``effects``, or of every effect known) and
+    --paper-eq1 as a dict."""
+    from .effects import resolve, user_rows
+    extra = user_rows() if effects is None else tuple(r for e in resolve(effects) for r in e.params)
     out = dict(parse_assignment(s, args.model, extra) for s in (args.set or []))
     if getattr(args, "paper_eq1", False):
         out["paper_eq1"] = True
@@ -220,6 +226,13 @@ def _progress(args):
     if getattr(args, "quiet", False):
         return None
     return lambda line: print(line, file=sys.stderr, flush=True)
+
+
+def _report_folder(args):
+    """A bad --report folder is refused before the work, not after it."""
+    if getattr(args, "report", None):
+        from .report import _check_folder
+        _check_folder(args.report)
 
 
 def _noise(args, m):
@@ -240,6 +253,7 @@ def cmd_compare(args) -> int:
     from .residuals import compare_fit
 
     _load_effect_files(args)
+    _report_folder(args)
     effects = tuple(args.effect or ())
     pb = _problem(args, effects)
     fit = pb.fit(effects)
@@ -247,7 +261,7 @@ def cmd_compare(args) -> int:
     if args.report:
         from .report import write_compare_report
         path = write_compare_report(pb, cmp, args.report)
-        print(f"wrote {path}", file=sys.stderr)
+        print(f"wrote {path} and index.html", file=sys.stderr)
     if args.json:
         print(json.dumps({"effects": list(effects), "loglike": fit.loglike,
                           "parameters": {k: float(v) for k, v in fit.parameters.items()},
@@ -266,13 +280,14 @@ def cmd_diagnose(args) -> int:
     from .diagnose import diagnose, format_diagnosis
 
     _load_effect_files(args)
+    _report_folder(args)
     m = _measurement(args)
-    d = diagnose(m, args.model, _overrides(args), names=args.candidate, progress=_progress(args),
+    d = diagnose(m, args.model, _overrides(args, None), names=args.candidate, progress=_progress(args),
                  workers=args.workers, noise=_noise(args, m), segment_s=args.segment)
     if args.report:
         from .report import write_diagnosis_report
         path = write_diagnosis_report(d, args.report)
-        print(f"wrote {path}", file=sys.stderr)
+        print(f"wrote {path} and index.html", file=sys.stderr)
     print(json.dumps(d.as_json()) if args.json else format_diagnosis(d))
     return 0
 
@@ -282,9 +297,14 @@ def cmd_fit(args) -> int:
     from .fitting import fit
 
     _load_effect_files(args)
+    _report_folder(args)
     effects = tuple(args.effect or ())
     pb = _problem(args, effects)
     res = fit(pb.m, effects, tuple(args.param or ()), args.model, problem=pb)
+    if args.report:
+        from .report import write_fit_report
+        path = write_fit_report(pb, res, res.comparison, args.report)
+        print(f"wrote {path} and index.html", file=sys.stderr)
     if args.json:
         print(json.dumps(res.as_json()))
         return 0
@@ -314,9 +334,6 @@ def cmd_synth(args) -> int:
 
     _load_effect_files(args)
     effects = tuple(args.effect or ())
-    for name, value in (("--duration", args.duration), ("--fs", args.fs)):
-        if not value > 0:
-            raise UserError(f"{name} {value!r}: allowed a positive number")
     chans = [c.strip() for c in args.channels.split(",")] if args.channels is not None else list(OUTPUTS)
     bad = [c for c in chans if c not in OUTPUTS]
     if bad:
@@ -388,7 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("validate", help="the FMUs run by fmpy against the analytic eigenfrequencies")
     p.add_argument("--fmu-dir", default="build", help="where the FMUs are (built there first)")
-    p.add_argument("--report", default="validation/report", help="report folder (report.md + PNG)")
+    p.add_argument("--report", default="validation/report", help="report folder (report.md + PNG, index.html)")
     p.add_argument("--quick", action="store_true", help="shorter records, same cases (CI)")
     p.add_argument("--no-build", action="store_true", help="take the FMUs in --fmu-dir as they are")
     p.set_defaults(func=cmd_validate)
@@ -422,7 +439,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="the model fitted to a measurement: error, where it fails")
     data_args(p)
-    p.add_argument("--report", help="folder for report.md and plots")
+    p.add_argument("--report", help="folder for report.md, its plots and index.html (interactive)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_compare)
 
@@ -430,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     data_args(p, effects=False)
     p.add_argument("--candidate", action="append", help="try only these candidates (default: all)")
     p.add_argument("--workers", type=int, default=None, help="threads for the likelihood's evaluations (default: CPUs)")
-    p.add_argument("--report", help="folder for report.md and plots")
+    p.add_argument("--report", help="folder for report.md, its plots and index.html (interactive)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=cmd_diagnose)
@@ -438,6 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="fit effects' parameters with standard errors and correlations")
     data_args(p)
     p.add_argument("--param", action="append", help="also re-estimate this table parameter (repeatable)")
+    p.add_argument("--report", help="folder for report.md, its plots and index.html (interactive)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_fit)
 
@@ -474,12 +492,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from .effects import EffectError
+    from .exact import FitError
     from .measurement import DataError
     try:
         return args.func(args)
-    except (ParameterError, UserError, FileNotFoundError, DataError) as err:
+    except (ParameterError, UserError, FileNotFoundError, DataError, EffectError) as err:
         print(f"peterfmu {args.command}: error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except FitError as err:  # the record gives the model nothing to start from: said, not a traceback
+        print(f"peterfmu {args.command}: error: {err}", file=sys.stderr)
+        if os.environ.get("PETERFMU_TRACEBACK"):
+            raise
+        return 1
     except np.linalg.LinAlgError as err:  # not the user's mistake: ours, said without a traceback
         print(f"peterfmu {args.command}: error: numerical failure ({err}) in the model's matrices or the "
               "likelihood; please report it with the record and the command (PETERFMU_TRACEBACK=1 shows "

@@ -55,6 +55,8 @@ class Step:
     """The candidate's score statistic at the model before it (noise held)."""
     sigmas: dict = field(default_factory=dict)
     line_errors: list = field(default_factory=list)
+    correlation: dict = field(default_factory=dict)
+    """{"names": [...], "matrix": [[...]]}: the correlation of the fitted parameters (final step)."""
 
     def as_dict(self):
         out = {"name": self.name, "error": self.error, "parameters": self.parameters, "loglike": self.loglike,
@@ -62,6 +64,9 @@ class Step:
                "line_errors": self.line_errors}
         if self.sigmas:
             out["sigmas"] = {k: _finite(v) for k, v in self.sigmas.items()}
+        if self.correlation:
+            out["correlation"] = {"names": self.correlation["names"],
+                                  "matrix": [[_finite(c) for c in row] for row in self.correlation["matrix"]]}
         if self.note:
             out["note"] = self.note
         return out
@@ -237,13 +242,15 @@ def _full_fit(pb, f):
 
 
 def _sigmas(pb, fit):
+    """(sigma per fitted parameter, their correlation {"names", "matrix"}) from the observed information."""
     if not fit.names:
-        return {}
+        return {}, {}
+    names = list(fit.names)
     try:
         cov = pb.covariance(fit, sandwich=False)
     except (ParameterError, FitError, np.linalg.LinAlgError):
-        return {n: float("nan") for n in fit.names}
-    return {n: cov.sigma(n) for n in fit.names}
+        return {n: float("nan") for n in names}, {}
+    return {n: cov.sigma(n) for n in names}, {"names": names, "matrix": cov.correlation(names).tolist()}
 
 
 def _line_errors(cmp):
@@ -344,7 +351,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         remaining = [r for r in remaining if r is not c]
         say(f"  + {c.name}: error {comparisons[-2].error:.4g} -> {cmp.error:.4g}")
     if selected:
-        selected[-1].sigmas = _sigmas(pb, current)
+        selected[-1].sigmas, selected[-1].correlation = _sigmas(pb, current)
     final = comparisons[-1]
     modes_hz = [mm["frequency_hz"] for mm in final.modes]
     unexplained = []

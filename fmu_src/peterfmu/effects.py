@@ -59,10 +59,51 @@ CATALOGUE: dict[str, type] = {}
 """Effects known by name."""
 
 
+class EffectError(Exception):
+    """A user's effect file or effect that fails (the message names it and what went wrong)."""
+
+
 def register(cls):
-    """Class decorator adding an effect to :data:`CATALOGUE`."""
+    """Class decorator adding an effect to :data:`CATALOGUE`; its parameters must not be named like
+    a table row (``--set`` and the fits would not know which is meant)."""
+    from .parameters import MODELS, table
+    rows = {p.name for m in MODELS for p in table(m)}
+    clash = [p.name for p in cls.params if p.name in rows]
+    if clash:
+        raise ParameterError(f"effect {cls.name!r}: parameter {clash[0]!r} is a row of the parameter table: allowed "
+                             "a name of its own (an effect frees a table row by listing it in Effect.fit)")
     CATALOGUE[cls.name] = cls
     return cls
+
+
+def user_rows() -> tuple:
+    """The parameters of every effect known, for ``--set`` where any effect may be fitted."""
+    seen = {}
+    for cls in CATALOGUE.values():
+        for p in cls.params:
+            seen.setdefault(p.name, p)
+    return tuple(seen.values())
+
+
+def apply(effect, lin, values):
+    """``effect.apply(lin, values)``, checked: it must return a model. A user's effect (from an
+    effect file) that raises is reported by name (:class:`EffectError`), not as the model being
+    invalid there."""
+    from .model import LinearModel
+    user = type(effect).__module__.startswith("peterfmu_user_")
+    try:
+        out = effect.apply(lin, values)
+    except ParameterError:
+        raise
+    except Exception as err:  # noqa: BLE001 (a user's code: any failure is reported by name)
+        if not user:
+            raise
+        raise EffectError(f"effect {effect.name!r} ({type(effect).__module__[len('peterfmu_user_'):]}.py): apply "
+                          f"raised {type(err).__name__}: {err}") from None
+    if not isinstance(out, LinearModel):
+        raise EffectError(f"effect {effect.name!r}: apply returned {type(out).__name__}: allowed the LinearModel it "
+                          "was given, with the effect's terms added (return lin, or dataclasses.replace(lin, ...))")
+    return out
 
 
 def load_effect_file(path) -> list[type]:
@@ -72,7 +113,12 @@ def load_effect_file(path) -> list[type]:
         raise ParameterError(f"effect file {str(path)!r} does not exist")
     spec = importlib.util.spec_from_file_location(f"peterfmu_user_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except SyntaxError as err:
+        raise EffectError(f"effect file {str(path)!r}: syntax error at line {err.lineno}: {err.msg}") from None
+    except Exception as err:  # noqa: BLE001 (a user's module: any failure is reported by name)
+        raise EffectError(f"effect file {str(path)!r} fails on import: {type(err).__name__}: {err}") from None
     found = [obj for obj in vars(module).values()
              if isinstance(obj, type) and issubclass(obj, Effect) and obj is not Effect]
     if not found:

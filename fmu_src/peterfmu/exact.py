@@ -34,7 +34,7 @@ import numpy as np
 from scipy.optimize import minimize, nnls
 
 from . import kalman
-from .effects import resolve
+from .effects import resolve, user_rows
 from .model import INPUTS, OUTPUTS, assemble
 from .parameters import ParameterError, Values
 
@@ -100,11 +100,14 @@ class NoiseSpec:
         return cls(red_hz=red, drift="drift" in words)
 
 
-def identifiable_inputs(lin, rtol: float = 1e-6) -> tuple[str, ...]:
+def identifiable_inputs(lin, rtol: float = 1e-6, channels=OUTPUTS) -> tuple[str, ...]:
     """The inputs whose white forcing a record can tell apart: greedily, in the order of
-    :data:`peterfmu.model.INPUTS`, those whose generalized-force covariance b b' (b = M^-1 B's
-    column) is not a combination of the ones kept before it."""
-    b = np.linalg.solve(lin.M, lin.B)
+    :data:`peterfmu.model.INPUTS`, those whose covariance b b' (b: the input's column of the
+    state-space B, restricted to the modes ``channels`` see) is not a combination of the ones kept
+    before it. A force that drives only modes no channel sees (F_z without z) is not identified."""
+    A, Bs, Cs, _ = lin.state_space()
+    Tb = kalman.observable_basis(Cs[[OUTPUTS.index(c) for c in channels]], kalman._eig(A))
+    b = Bs if Tb is None else Tb.T @ Bs  # what reaches the modes the channels see
     kept, basis = [], np.zeros((0, b.shape[0] ** 2))
     for i, name in enumerate(INPUTS):
         v = np.outer(b[:, i], b[:, i]).ravel()
@@ -220,8 +223,8 @@ class Problem:
         self.y = np.ascontiguousarray(measurement.array(), float)
         self.fs = float(measurement.fs)
         self.noise_spec = noise or NoiseSpec()
-        lin = assemble(model, Values(model, self.overrides))
-        self.inputs = identifiable_inputs(lin)
+        lin = assemble(model, self.values(()))
+        self.inputs = identifiable_inputs(lin, channels=self.channels)
         self.level_names = self._level_names()
         self.reference = f"sensor_{self.channels[0]}"
         self.threads = threads or max(1, min(len(os.sched_getaffinity(0)), 8))
@@ -241,9 +244,14 @@ class Problem:
         return tuple(names)
 
     def values(self, effects=(), params=None) -> Values:
-        """Parameter values: the overrides, then ``params``."""
-        extra = tuple(r for e in resolve(effects) for r in e.params)
-        return Values(self.model, {**self.overrides, **(params or {})}, extra=extra)
+        """Parameter values: the overrides, then ``params`` (an effect's parameter set by ``--set`` is
+        known to every model, in use only where the effect is)."""
+        extra = {r.name: r for e in resolve(effects) for r in e.params}
+        given = {**self.overrides, **(params or {})}
+        for r in user_rows():
+            if r.name in given:
+                extra.setdefault(r.name, r)
+        return Values(self.model, given, extra=tuple(extra.values()))
 
     def linear(self, effects=(), params=None):
         return assemble(self.model, self.values(effects, params), resolve(effects))

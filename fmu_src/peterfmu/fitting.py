@@ -54,6 +54,8 @@ class FitResult:
     whiteness: dict = field(default_factory=dict)
     held: tuple = ()
     unconstrained: tuple = ()
+    comparison: object = field(default=None, repr=False)
+    """The fitted model against its record (:class:`peterfmu.residuals.Comparison`)."""
 
     def as_json(self) -> dict:
         return {"effects": list(self.effects), "error": self.error, "loglike": self.loglike,
@@ -107,4 +109,4 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, nois
     for n in cov.unconstrained:
         sig[n] = sw[n] = float("nan")
     return FitResult({n: float(best.parameters[n]) for n in names}, sig, corr, names, best.loglike, cmp.error, effects,
-                     sw, dict(best.levels), cmp.whiteness, cov.held, cov.unconstrained)
+                     sw, dict(best.levels), cmp.whiteness, cov.held, cov.unconstrained, cmp)

@@ -169,6 +169,33 @@ def process_noise(A, G, W, T, eig=None):
     return 0.5 * (Q + Q.T)
 
 
+UNOBSERVABLE_RTOL = 1e-10
+"""A mode whose readout |C v| is below this share of |C| |v| is unobservable in the record's channels."""
+
+
+def observable_basis(C, eig):
+    """Orthonormal basis T (n, r) of the complement of the unobservable subspace of (A, C), or None
+    where every mode is observable (or A has no well-conditioned eigenbasis).
+
+    The unobservable subspace N is spanned by the modes that no channel sees (C v = 0: the bounce
+    in a record without z); it is invariant under A, so T' A N = 0 and z = T' x evolves on its own:
+    z' = T' A T z + T' w, y = C T z. The likelihood of the record is that of the reduced model
+    exactly, and its filter stays finite where the full one's covariance of N grows without bound.
+    """
+    lam, V, ok = eig
+    if not ok:
+        return None
+    seen = np.linalg.norm(C @ V, axis=0) / (np.linalg.norm(C) * np.linalg.norm(V, axis=0))
+    hidden = seen < UNOBSERVABLE_RTOL
+    if not hidden.any():
+        return None
+    Vh = V[:, hidden]
+    N, sv, _ = np.linalg.svd(np.hstack([Vh.real, Vh.imag]), full_matrices=False)
+    N = N[:, sv > 1e-12 * sv[0]]
+    U = np.linalg.svd(N, full_matrices=True)[0]
+    return U[:, N.shape[1]:]
+
+
 def discretize(lin, noise: Noise, fs: float, channels=OUTPUTS) -> Discrete:
     """The sampled model of ``lin`` (:class:`peterfmu.model.LinearModel`) under ``noise``, for a record
     of ``channels`` at ``fs`` [Hz]."""
@@ -182,8 +209,14 @@ def discretize(lin, noise: Noise, fs: float, channels=OUTPUTS) -> Discrete:
     Ad = transition(A, T, eig)
     W = np.diag(np.asarray(noise.force_asd, float) ** 2 / 2.0)  # two-sided PSD of the forces
     Qp = process_noise(A, B, W, T, eig)
+    Cp = Cs[idx]
     names = [f"{c}" for c in lin.coordinates] + [f"{c}_dot" for c in lin.coordinates]
-    blocks_A, blocks_Q, cols_C, start, p0 = [Ad], [Qp], [Cs[idx]], [True] * nx, [0.0] * nx
+    Tb = observable_basis(Cp, eig)
+    if Tb is not None:  # the modes no channel sees left out (exactly: see observable_basis)
+        Ad, Qp, Cp = Tb.T @ Ad @ Tb, Tb.T @ Qp @ Tb, Cp @ Tb
+        nx = Tb.shape[1]
+        names = [f"observable_{k}" for k in range(nx)]
+    blocks_A, blocks_Q, cols_C, start, p0 = [Ad], [Qp], [Cp], [True] * nx, [0.0] * nx
     offsets = []
     drift = np.asarray(noise.drift_asd, float)[idx]
     for j, c in enumerate(channels):
@@ -472,3 +505,22 @@ def innovations(y, sys: Discrete) -> tuple[np.ndarray, np.ndarray, LogLik]:
         off = sys.D[:, sys.d1:] @ first.offsets
     second = loglike(np.asarray(y, float) - off, without_offsets(sys), keep=True)
     return second.innovations, off, first
+
+
+def spectrum(sys: Discrete, freqs, fs: float) -> np.ndarray:
+    """The record's one-sided PSD the model expects per channel [unit^2/Hz], shape (len(freqs), p).
+
+    ``2 / fs [C (z - A)^-1 Q (z - A)^-H C' + diag(R)]`` at ``z = exp(2 pi i f / fs)`` for
+    ``0 < f <= fs / 2`` [Hz]: the sampled model's own spectrum, aliasing included; the offsets
+    (constants) have none away from zero frequency.
+    """
+    f = np.asarray(freqs, float)
+    n = sys.A.shape[0]
+    out = np.empty((len(f), len(sys.channels)))
+    for lo in range(0, len(f), 2048):
+        z = np.exp(2j * np.pi * f[lo:lo + 2048] / fs)
+        M = z[:, None, None] * np.eye(n) - sys.A[None]
+        G = np.linalg.solve(np.swapaxes(M, 1, 2), np.broadcast_to(sys.C.T, (len(z),) + sys.C.T.shape))
+        G = np.swapaxes(G, 1, 2)  # C (z - A)^-1, shape (nf, p, n)
+        out[lo:lo + 2048] = np.einsum("fpn,nm,fpm->fp", G, sys.Q, G.conj()).real + sys.R[None, :]
+    return 2.0 * out / fs

@@ -10,9 +10,13 @@ What is checked, and what happens:
 * unknown or duplicate column names, no ``time``, no observable: :class:`DataError`;
 * time not strictly increasing, or not uniform (a step off the median by more than ``1e-6`` of
   it): :class:`DataError` naming the first bad sample;
-* NaN samples: with ``gaps="segment"`` (default) the record is split into the stretches where every
-  channel is finite, and the split is reported in :attr:`Measurement.notes`; with
-  ``gaps="refuse"``, :class:`DataError`;
+* NaN samples (a written NaN or an empty CSV cell): with ``gaps="segment"`` (default) the record is
+  split into the stretches where every channel is finite, and the split is reported in
+  :attr:`Measurement.notes`; with ``gaps="refuse"``, :class:`DataError`;
+* an infinite sample, a channel with no finite sample or one that never changes (no noise, no
+  likelihood), a longest stretch without gaps under :data:`MIN_SAMPLES`: :class:`DataError`;
+* a file that is not text (CSV) or not HDF5, a CSV row with too few or too many cells, an HDF5
+  member that is a group, not 1-D, or not of real numbers: :class:`DataError`;
 * a channel whose size says the wrong unit (a translation beyond 0.05 m: a TM in its sensor has
   millimetres of room, so the file is probably in mm or um; an angle beyond 1 rad: degrees?):
   :class:`DataError`;
@@ -32,6 +36,9 @@ MAX_TRANSLATION = 0.05
 MAX_ANGLE = 1.0
 """Largest |theta|, |eta|, |phi| [rad] accepted (a larger one is most likely in degrees)."""
 UNIFORM_RTOL = 1e-6
+MIN_SAMPLES = 128
+"""Fewest samples in the longest stretch without gaps: the Welch spectra the fits start from (8
+segments) need segments of 16 or more."""
 
 
 class DataError(ValueError):
@@ -115,7 +122,21 @@ def _validate(path, names, time, columns, gaps):
         if name not in columns:
             continue
         v = np.asarray(columns[name], dtype=float)
+        if v.shape != time.shape:
+            raise DataError(f"{path}: channel {name} of shape {v.shape} beside time of shape {time.shape}: allowed one "
+                            "value per sample")
+        inf = np.isinf(v)
+        if inf.any():
+            k = int(np.argmax(inf))
+            raise DataError(f"{path}: channel {name} has {int(inf.sum())} infinite sample(s), the first at t = "
+                            f"{float(time[k])!r} s: allowed finite values (a gap is NaN or an empty cell)")
         finite = v[np.isfinite(v)]
+        if not finite.size:
+            raise DataError(f"{path}: channel {name} has no finite sample: allowed a channel with data (or drop its "
+                            "column)")
+        if np.all(finite == finite[0]):
+            raise DataError(f"{path}: channel {name} is {float(finite[0])!r} throughout: a channel without noise has no "
+                            "likelihood; allowed a channel that varies (or drop its column)")
         limit = MAX_TRANSLATION if unit == "m" else MAX_ANGLE
         if finite.size and np.max(np.abs(finite)) > limit:
             guess = "mm or um" if unit == "m" else "degrees"
@@ -136,6 +157,10 @@ def _validate(path, names, time, columns, gaps):
         segments = [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
         notes.append(f"{bad} sample(s) with NaN: the record is split into {len(segments)} segment(s) of "
                      + ", ".join(f"{(b - a) * step:g} s" for a, b in segments))
+    longest = max(b - a for a, b in segments)
+    if longest < MIN_SAMPLES:
+        raise DataError(f"{path}: the longest stretch without gaps has {longest} samples: allowed at least "
+                        f"{MIN_SAMPLES} (the spectra the fits start from need 8 segments of 16 or more)")
     return Measurement(str(path), 1.0 / step, float(time[0]), ordered, segments, notes)
 
 
@@ -144,20 +169,38 @@ def read_csv(path, gaps: str = "segment") -> Measurement:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"measurement file {str(path)!r} does not exist")
-    with open(path) as f:
-        header = f.readline().strip()
-    names = [n.strip().strip('"') for n in header.split(",")]
-    data = _read_numbers(path, len(names))
+    try:
+        with open(path, encoding="utf-8") as f:
+            header = f.readline().strip()
+        names = [n.strip().strip('"') for n in header.split(",")]
+        data = _read_numbers(path, len(names))
+    except UnicodeDecodeError as err:
+        raise DataError(f"{path}: not a text file (byte {err.start} is not UTF-8): allowed a CSV table of numbers") \
+            from None
     if data.shape[1] != len(names):
         raise DataError(f"{path}: {data.shape[1]} columns of numbers under {len(names)} names")
     columns = {n: data[:, i] for i, n in enumerate(names)}
     return _validate(path, names, columns.get("time", []), columns, gaps)
 
 
+def _short_row(path: Path, ncols: int):
+    """The first data row (1-based, header 0) without ``ncols`` cells, or None."""
+    k = 0
+    with open(path, "rb") as f:
+        f.readline()
+        for line in f:
+            if not line.strip():
+                continue
+            k += 1
+            if line.count(b",") != ncols - 1:
+                return k, line.count(b",") + 1
+    return None
+
+
 def _read_numbers(path: Path, ncols: int) -> np.ndarray:
     """The numbers under the header: pandas' C parser when pandas is there (ten times numpy's on a
-    1-day record, see ``peterfmu bench``), ``numpy.loadtxt`` otherwise and whenever pandas found a
-    NaN (pandas pads a short row with NaN; loadtxt refuses it, and still reads a written "nan")."""
+    1-day record, see ``peterfmu bench``), ``numpy.loadtxt`` otherwise. An empty cell is a NaN (a
+    gap) like a written "nan"; a row with too few cells (pandas pads it with NaN) is refused."""
     try:
         import pandas as pd
     except ImportError:
@@ -168,8 +211,14 @@ def _read_numbers(path: Path, ncols: int) -> np.ndarray:
                                skip_blank_lines=True).to_numpy()
         except (ValueError, pd.errors.ParserError, pd.errors.EmptyDataError):
             data = None  # the strict reader below says what is wrong
-        if data is not None and data.ndim == 2 and data.shape[1] == ncols and not np.isnan(data).any():
-            return data
+        if data is not None and data.ndim == 2 and data.shape[1] == ncols:
+            if not np.isnan(data).any():
+                return data
+            bad = _short_row(path, ncols)
+            if bad is None:
+                return data
+            raise DataError(f"{path}: row {bad[0]} has {bad[1]} cells under {ncols} names: allowed one cell per "
+                            "column (an empty cell is a gap)")
     try:
         return np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     except ValueError as err:
@@ -184,6 +233,27 @@ def read_hdf5(path, group: str = "/", gaps: str = "segment") -> Measurement:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"measurement file {str(path)!r} does not exist")
+    try:
+        return _read_hdf5(h5py, path, group, gaps)
+    except DataError:
+        raise
+    except (OSError, RuntimeError, KeyError, TypeError, ValueError) as err:  # h5py's errors on a damaged file
+        raise DataError(f"{path}: not a readable HDF5 measurement ({err})") from None
+
+
+def _dataset(h5py, path, g, name, ndim):
+    d = g[name]
+    if not isinstance(d, h5py.Dataset):
+        raise DataError(f"{path}: {name!r} is a group: allowed a dataset")
+    if d.dtype.kind not in "fiu":
+        raise DataError(f"{path}: dataset {name!r} holds {d.dtype}: allowed real numbers")
+    if d.ndim != ndim:
+        raise DataError(f"{path}: dataset {name!r} has shape {d.shape}: allowed {ndim}-D"
+                        + (" (one value per sample)" if ndim == 1 else " (samples x columns)"))
+    return np.asarray(d, dtype=float)
+
+
+def _read_hdf5(h5py, path, group, gaps):
     with h5py.File(path, "r") as f:
         if group not in f:
             raise DataError(f"{path}: no group {group!r}")
@@ -192,14 +262,14 @@ def read_hdf5(path, group: str = "/", gaps: str = "segment") -> Measurement:
             cols = g["table"].attrs.get("columns")
             if cols is None:
                 raise DataError(f"{path}: dataset 'table' has no attribute 'columns' naming its columns")
-            names = [c.decode() if isinstance(c, bytes) else str(c) for c in cols]
-            table = np.asarray(g["table"], dtype=float)
-            if table.ndim != 2 or table.shape[1] != len(names):
+            names = [c.decode() if isinstance(c, bytes) else str(c) for c in np.atleast_1d(cols)]
+            table = _dataset(h5py, path, g, "table", 2)
+            if table.shape[1] != len(names):
                 raise DataError(f"{path}: 'table' of shape {table.shape} under {len(names)} column names")
             columns = {n: table[:, i] for i, n in enumerate(names)}
         else:
             names = list(g.keys())
-            columns = {n: np.asarray(g[n], dtype=float) for n in names}
+            columns = {n: _dataset(h5py, path, g, n, 1) for n in names}
             lengths = {n: len(v) for n, v in columns.items()}
             if len(set(lengths.values())) > 1:
                 raise DataError(f"{path}: datasets of different lengths {lengths}")

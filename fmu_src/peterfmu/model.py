@@ -285,9 +285,29 @@ def assemble(model: str = "single", values: Values | dict | None = None, effects
         K = _gravity_hessian(model, q_eq, p, v) + _springs(model, names, v)
         Cq, B = _readout_and_inputs(model, q_eq, p, names)
     lin = LinearModel(model, names, M, np.zeros((n, n)), K, B, Cq, np.zeros((6, n)), q_eq)
+    from .effects import apply
     for effect in effects:
-        lin = effect.apply(lin, v) or lin
+        lin = apply(effect, lin, v)
+    _check_regular(lin, v)
     return lin
+
+
+SINGULAR_COND = 1e12
+"""Condition number of the mass matrix beyond which the model is refused as singular."""
+
+
+def _check_regular(lin: LinearModel, v: dict):
+    """Refuse values (each inside its own range) that together make M q'' + K q = B u singular or
+    not finite, naming the masses and inertias: the model's equations would be NaN, not wrong."""
+    finite = all(np.all(np.isfinite(a)) for a in (lin.M, lin.K, lin.C, lin.B, lin.Cq))
+    s = np.linalg.svd(lin.M, compute_uv=False) if finite else np.array([np.inf, 0.0])
+    if finite and s[-1] > s[0] / SINGULAR_COND:
+        return
+    names = [n for spec in _BODIES[lin.model].values() for n in (spec["mass"], *spec["inertia"])]
+    cond = s[0] / s[-1] if s[-1] > 0 else np.inf
+    raise ParameterError("the model is singular at these values (" + ", ".join(f"{n} = {v[n]:g}" for n in names)
+                         + f"; mass matrix condition number {cond:.3g}): allowed masses and inertias that keep it "
+                         f"below {SINGULAR_COND:g}")
 
 
 def initial_state(lin: LinearModel, v: dict) -> np.ndarray:

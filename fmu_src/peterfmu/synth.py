@@ -18,7 +18,7 @@ import numpy as np
 from scipy.linalg import cholesky, expm
 
 from .model import OUTPUTS, assemble, initial_state
-from .parameters import Values
+from .parameters import ParameterError, Values
 from .statespace import zoh
 
 DEFAULT_FORCE_ASD = (3e-10, 3e-10, 3e-9, 1e-13, 1e-13, 1e-13)
@@ -31,6 +31,33 @@ the torsion frequency (kappa_t, I33) is pinned only weakly in 2 h records, whate
 excitation: see the README, "Fit with uncertainties, synthetic records"."""
 DEFAULT_SENSOR_ASD = (1e-9, 1e-9, 1e-9, 1e-8, 1e-8, 1e-8)
 """White sensor noise on x y z [m/sqrt(Hz)] and theta eta phi [rad/sqrt(Hz)]."""
+
+
+MAX_SAMPLES = 20_000_000
+"""Most samples of one synthetic record (about 9 days at 25 Hz; ~3 GB while it is made)."""
+
+
+def check_arguments(duration, fs, seed, force_asd, sensor_asd) -> int:
+    """The number of samples, or a :class:`ParameterError` naming the argument, its value and what is
+    allowed (a record is never clipped or made of NaN)."""
+    for name, value, unit in (("duration", duration, "s"), ("fs", fs, "Hz")):
+        if not (isinstance(value, (int, float, np.integer, np.floating)) and np.isfinite(value) and value > 0):
+            raise ParameterError(f"{name} {value!r} {unit}: allowed a finite positive number")
+    n = int(round(duration * fs))
+    if not 2 <= n <= MAX_SAMPLES:
+        raise ParameterError(f"duration {duration:g} s at fs {fs:g} Hz is {duration * fs:.4g} samples: allowed 2 to "
+                             f"{MAX_SAMPLES:.3g} (about {MAX_SAMPLES / 25 / 86400:.0f} days at 25 Hz)")
+    if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and 0 <= seed < 2 ** 63):
+        raise ParameterError(f"seed {seed!r}: allowed an integer from 0 to 2^63 - 1")
+    for name, asd, names in (("force_asd", force_asd, ("F_x", "F_y", "F_z", "tau_x", "tau_y", "tau_z")),
+                             ("sensor_asd", sensor_asd, OUTPUTS)):
+        a = np.asarray(asd, float)
+        if a.shape != (6,):
+            raise ParameterError(f"{name} {tuple(asd)!r}: allowed 6 values ({', '.join(names)})")
+        for k, v in zip(names, a):
+            if not (np.isfinite(v) and v >= 0):
+                raise ParameterError(f"{name} of {k} {float(v)!r}: allowed a finite ASD >= 0")
+    return n
 
 
 @dataclass
@@ -75,7 +102,14 @@ def process_noise(A, G, W, T):
 def synthesize(model="single", overrides=None, effects=(), duration=7200.0, fs=25.0, seed=1,
                force_asd=DEFAULT_FORCE_ASD, sensor_asd=DEFAULT_SENSOR_ASD) -> Synthetic:
     """Simulate ``duration`` [s] at ``fs`` [Hz] of the model with the given parameters and effects,
-    excited by white force/torque noise and observed with white sensor noise (reproducible by seed)."""
+    excited by white force/torque noise and observed with white sensor noise (reproducible by seed).
+
+    Raises
+    ------
+    ParameterError
+        An argument out of its range (:func:`check_arguments`) or values that make the model singular.
+    """
+    n = check_arguments(duration, fs, seed, force_asd, sensor_asd)
     values = Values(model, dict(overrides or {}), extra=tuple(r for e in effects for r in e.params))
     lin = assemble(model, values, effects)
     A, B, C, _ = lin.state_space()
@@ -91,7 +125,6 @@ def synthesize(model="single", overrides=None, effects=(), duration=7200.0, fs=2
         w, U = np.linalg.eigh(Q)
         L = U * np.sqrt(np.clip(w, 0.0, None))
     rng = np.random.default_rng(seed)
-    n = int(round(duration * fs))
     kicks = rng.standard_normal((n, A.shape[0])) @ L.T
     # an undamped model has no stationary state: start from the *_start parameters (rest by
     # default) and let the noise build the motion

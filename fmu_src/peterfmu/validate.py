@@ -68,23 +68,25 @@ class Report:
     def failures(self):
         return [r for r in self.rows if not r.passed]
 
-    def markdown(self) -> str:
-        out = ["# peterfmu validation report", "",
-               "Every measured value comes from the FMUs run by fmpy (no back door into the Python "
-               "model); expected values come from the analytic model. Errors are relative unless the "
-               "tolerance column says `abs`.", "",
-               "| case | quantity | expected | measured | error | tolerance | pass | note |",
-               "|---|---|---|---|---|---|---|---|"]
+    def document(self, out: Path):
+        """The report as a :class:`peterfmu.document.Document` (figures: PNGs in ``out``)."""
+        from .document import Document, Heading, Image, Table, Text
+        rows = []
         for r in self.rows:
             tol = ">= expected" if r.at_least else f"{r.tolerance:.1e}" + ("" if r.relative else " abs")
-            out.append(f"| {r.case} | {r.quantity} | {r.expected:.10g} | {r.measured:.10g} | {r.error:+.2e} | "
-                       f"{tol} | {'yes' if r.passed else '**NO**'} | {r.note} |")
-        out += [""] + self.text + [""]
-        for title, name in self.figures:
-            out += [f"## {title}", "", f"![{title}]({name})", ""]
+            rows.append([r.case, r.quantity, float(r.expected), float(r.measured), f"{r.error:+.2e}", tol,
+                         "yes" if r.passed else "**NO**", r.note])
         n = len(self.rows)
-        out.append(f"**{n - len(self.failures)} of {n} rows pass.**")
-        return "\n".join(out)
+        doc = Document("peterfmu validation report", [
+            Text("Every measured value comes from the FMUs run by fmpy (no back door into the Python model); "
+                 "expected values come from the analytic model. Errors are relative unless the tolerance column "
+                 "says `abs`."),
+            Table(["case", "quantity", "expected", "measured", "error", "tolerance", "pass", "note"], rows,
+                  sortable=True, fmt=".10g"),
+            *[Text(t) for t in self.text if t]])
+        for title, name in self.figures:
+            doc.add(Heading(title), Image(title, out / name))
+        return doc.add(Text(f"**{n - len(self.failures)} of {n} rows pass.**"))
 
 
 def _eig_hz(lin):
@@ -395,5 +397,5 @@ def run_validation(fmu_dir="build", report_dir="validation/report", quick=False,
     case_double(rep, double, quick, out)
     case_steps_and_inputs(rep, single)
     case_long_run(rep, single, quick)
-    (out / "report.md").write_text(rep.markdown())
+    rep.document(out).write(out)
     return rep
