@@ -17,6 +17,16 @@ def fmu_dir(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def native_dir(tmp_path_factory):
+    """The native FMUs: FMI 2.0 in the folder, FMI 3.0 in its fmi3/."""
+    from peterfmu.native import build_native, build_native3
+    out = tmp_path_factory.mktemp("native")
+    build_native(out)
+    build_native3(out / "fmi3")
+    return out
+
+
 @pytest.fixture(autouse=True)
 def _catalogue_as_shipped():
     """An --effect-file loaded by one test registers its effects in the catalogue; the next test sees

@@ -10,17 +10,9 @@ from conftest import PAPER_ANGLES
 from fmu_helpers import logged_error, refused_at_initialization
 from peterfmu.fmusim import LogCollector, run_fmu, slave
 from peterfmu.model import OUTPUTS
-from peterfmu.native import bench_native, build_native, build_native3
+from peterfmu.native import bench_native
 
 START = dict(PAPER_ANGLES, theta_start=1e-5, eta_start=2e-5, phi_start=1e-4, delta_start=1e-7)
-
-
-@pytest.fixture(scope="module")
-def native_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("native")
-    build_native(out)
-    build_native3(out / "fmi3")
-    return out
 
 
 @pytest.mark.parametrize("name", ["SinglePendulum", "DoublePendulum"])
@@ -47,8 +39,8 @@ def test_fmi3_fmu_steps_exactly_like_the_fmi2_one(native_dir, name):
 def test_model_exchange_under_cvode_converges_to_the_exact_stepping(native_dir, name):
     """fmpy's CVode on the ME interface vs exact ZOH stepping of the CS interface, 20 s: the
     difference is CVode's (BDF) global error, so it must shrink with the tolerance: at rtol 1e-10
-    below 1e-3 of each channel's amplitude (the 8.5 Hz bounce in z is hardest, 2e-4 measured) and
-    at least 20 times below what rtol 1e-8 gives."""
+    below 1e-5 of each channel's amplitude (the 8.5 Hz bounce in z is hardest, 1e-6 measured) and
+    below what rtol 1e-8 gives in every channel (with the states' nominals, 2e-10 to 4e-5 there)."""
     import fmpy
     sv = dict(PAPER_ANGLES, theta_start=1e-2, eta_start=2e-2, phi_start=1e-1, delta_start=1e-3)
     path = str(native_dir / f"{name}.fmu")
@@ -59,8 +51,8 @@ def test_model_exchange_under_cvode_converges_to_the_exact_stepping(native_dir, 
         me = fmpy.simulate_fmu(path, fmi_type="ModelExchange", solver="CVode", relative_tolerance=rtol,
                                stop_time=20.0, output_interval=0.04, start_values=sv, output=list(OUTPUTS))
         err[rtol] = np.array([np.max(np.abs(me[o] - cs[o])) / np.max(np.abs(cs[o])) for o in OUTPUTS])
-    assert np.all(err[1e-10] < 1e-3)
-    assert np.all(err[1e-10] < err[1e-8] / 20)
+    assert np.all(err[1e-10] < 1e-5)
+    assert np.all(err[1e-10] < err[1e-8])
 
 
 def test_native_single_pendulum_steps_over_a_million_times_a_second_from_c():

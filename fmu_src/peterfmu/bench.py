@@ -46,7 +46,7 @@ import builtins
 
 from pythonfmu import Fmi2Causality, Fmi2Slave, Real
 
-# pythonfmu 0.7.0 decrefs this module's dict once per instantiation (see peterfmu.fmu.keep_module_dict)
+# pythonfmu 0.7.0 decrefs this module's dict once per instantiation (see peterfmu.build._LOADER)
 builtins.__dict__.setdefault("_peterfmu_bench_keep", []).append(globals())
 
 

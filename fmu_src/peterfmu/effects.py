@@ -8,8 +8,10 @@ and the parameter values, and returns the modified model.
 """
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import math
+import sys
 from pathlib import Path
 
 from .parameters import ParameterError, Param
@@ -106,6 +108,29 @@ def apply(effect, lin, values):
     return out
 
 
+@contextlib.contextmanager
+def _as_peterfmu():
+    """While a user's effect file is imported, ``peterfmu`` is this copy of the package (inside an
+    FMU it runs under a name of its own; the file says ``from peterfmu.effects import Effect``)."""
+    pkg = __name__.rpartition(".")[0]
+    if pkg == "peterfmu":
+        yield
+        return
+    saved = {}
+    for name in [m for m in sys.modules if m == pkg or m.startswith(pkg + ".")]:
+        alias = "peterfmu" + name[len(pkg):]
+        saved[alias] = sys.modules.get(alias)
+        sys.modules[alias] = sys.modules[name]
+    try:
+        yield
+    finally:
+        for alias, mod in saved.items():
+            if mod is None:
+                sys.modules.pop(alias, None)
+            else:
+                sys.modules[alias] = mod
+
+
 def load_effect_file(path) -> list[type]:
     """Import a user's effect module and register the Effect subclasses it defines."""
     path = Path(path)
@@ -114,7 +139,8 @@ def load_effect_file(path) -> list[type]:
     spec = importlib.util.spec_from_file_location(f"peterfmu_user_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     try:
-        spec.loader.exec_module(module)
+        with _as_peterfmu():
+            spec.loader.exec_module(module)
     except SyntaxError as err:
         raise EffectError(f"effect file {str(path)!r}: syntax error at line {err.lineno}: {err.msg}") from None
     except Exception as err:  # noqa: BLE001 (a user's module: any failure is reported by name)

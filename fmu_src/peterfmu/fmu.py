@@ -23,7 +23,7 @@ from pythonfmu.enums import Fmi2Status
 from . import __version__
 from .effects import resolve
 from .model import INPUT_UNITS, INPUTS, OUTPUT_UNITS, OUTPUTS, assemble, initial_state
-from .parameters import ParameterError, Values, table
+from .parameters import ParameterError, Values, derived_note, table
 from .statespace import Stepper
 
 BUILD_CONFIG = "peterfmu_build.json"
@@ -39,21 +39,18 @@ _UNITS = {
 }
 
 
-_SLAVE_MODULE_DICT_REFS: list = []
+_CLASSES: dict = {}
 
 
-def keep_module_dict(namespace: dict) -> None:
-    """Hold one more reference to a slave module's globals (call it at the slave module's top level).
-
-    pythonfmu 0.7.0's binary (``findClass`` in PySlaveInstance.cpp) executes the slave file in the
-    module's dict and then calls Py_DECREF on that dict, a *borrowed* reference, once per
-    instantiation. The dict is then freed while the module still uses it: its memory is reused
-    (we found the instantiation kwargs in it), the next instantiation in the same process fails
-    with "module has no attribute 'SinglePendulum'" (fmi2Fatal), and interpreter shutdown can
-    abort with "corrupted double-linked list" (rc 134). Because findClass runs the file's code
-    before its stray decref, this call adds exactly the reference that the decref takes away.
-    """
-    _SLAVE_MODULE_DICT_REFS.append(namespace)
+def slave_class(name: str, module: str, base: str, attrs: dict):
+    """The slave class ``name`` of an FMU: a subclass of ``base`` (in this package's ``module``) with
+    ``attrs``, made once per package copy (the FMU's entry point asks for it at each instantiation)."""
+    import importlib
+    key = (name, module, base, tuple(sorted(attrs.items())))
+    if key not in _CLASSES:
+        parent = getattr(importlib.import_module(f"{__package__}.{module}"), base)
+        _CLASSES[key] = type(name, (parent,), {**attrs, "__module__": f"{__package__}.{module}"})
+    return _CLASSES[key]
 
 
 def _start_of(p, values):
@@ -111,14 +108,13 @@ class PendulumSlave(RejectingSlave):
                                 base=Path(self.resources) if self.resources else None)
         self._rows = table(self.MODEL) + [r for e in self._effects for r in e.params]
         defaults = Values(self.MODEL, {}, extra=tuple(r for e in self._effects for r in e.params)).values
-        self._set_by_host: set[str] = set()
         for p in self._rows:
-            setattr(self, p.name, _start_of(p, defaults))
+            setattr(self, p.name, 0.0 if p.derived else _start_of(p, defaults))  # 0: follows (derived_note)
             var_cls = Boolean if p.kind == "bool" else Real
             self.register_variable(var_cls(
                 p.name, causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed,
-                description=p.description + (f" (follows {p.derived} unless set)" if p.derived else ""),
-                setter=self._setter(p.name)))
+                description=p.description + (derived_note(p) if p.derived else ""),
+                getter=self._getter(p), setter=self._setter(p.name)))
         self._u = np.zeros(len(INPUTS))
         self._u_bad = False
         self._y = [0.0] * len(OUTPUTS)
@@ -141,8 +137,21 @@ class PendulumSlave(RejectingSlave):
     def _setter(self, name):
         def set_value(value):
             setattr(self, name, value)
-            self._set_by_host.add(name)
         return set_value
+
+    def _getter(self, p):
+        """A parameter's value; a derived one (l_c) left at 0 reads as the value it follows."""
+        if not p.derived:
+            return lambda: getattr(self, p.name)
+
+        def get_value():
+            if getattr(self, p.name) != 0.0:
+                return getattr(self, p.name)
+            try:
+                return float(self._assemble_values().values[p.name])
+            except ParameterError:
+                return 0.0
+        return get_value
 
     def _input_setter(self, i):
         def set_value(value):
@@ -163,24 +172,40 @@ class PendulumSlave(RejectingSlave):
         return json.loads(path.read_text()) if path.exists() else {}
 
     # --- FMI calls --------------------------------------------------------------------------------
-    def exit_initialization_mode(self):
-        self.peterfmu_error = False
+    def _assemble(self):
+        """The linear model of the parameters as they are now, and their values."""
+        values = self._assemble_values()
+        return assemble(self.MODEL, values, self._effects), values
+
+    def _assemble_values(self):
+        """The parameter values as set (a derived one at 0 follows what it is derived from)."""
         overrides = {p.name: getattr(self, p.name) for p in self._rows
-                     if not p.derived or p.name in self._set_by_host}
+                     if not p.derived or getattr(self, p.name) != 0.0}
+        return Values(self.MODEL, overrides, extra=tuple(r for e in self._effects for r in e.params))
+
+    def _stepper_of(self, x=None):
+        """A Stepper for the parameters as they are now (from x, else the start state), or None
+        after logging why not (fmi2Error through the shim)."""
         try:
-            values = Values(self.MODEL, overrides, extra=tuple(r for e in self._effects for r in e.params))
-            lin = assemble(self.MODEL, values, self._effects)
+            lin, values = self._assemble()
         except ParameterError as err:
             self._reject(str(err))
-            return
+            return None
         except Exception as err:  # an unforeseen failure must still be an fmi2Error, not a fatal one
             self._reject(f"initialization failed: {err!r}")
-            return
+            return None
         A, B, C, _ = lin.state_space()
-        self._stepper = Stepper(A, B, initial_state(lin, values.values), C)
+        st = Stepper(A, B, initial_state(lin, values.values) if x is None else np.asarray(x, float), C)
         for i, u in enumerate(self._u):
-            self._stepper.set_input(i, u)
-        self._y = self._stepper.y.tolist()
+            st.set_input(i, u)
+        return st
+
+    def exit_initialization_mode(self):
+        self.peterfmu_error = False
+        st = self._stepper_of()
+        if st is not None:
+            self._stepper = st
+            self._y = st.y.tolist()
 
     def do_step(self, current_time, step_size):
         # the good path first and alone: this runs once per communication step (issue #7)
@@ -201,9 +226,16 @@ class PendulumSlave(RejectingSlave):
 
     def get_real(self, vrs):
         """The six outputs in their own order come straight from the step's list (a co-simulation
-        master asks for exactly these every step); anything else through pythonfmu's look-up."""
-        if vrs == self._output_vrs:
+        master asks for exactly these every step); anything else through pythonfmu's look-up.
+        Before initialization the outputs are those of the start state of the parameters set so far
+        (FMI 2.0: initial="calculated"), not zeros."""
+        if vrs == self._output_vrs and self._stepper is not None:
             return self._y
+        if self._stepper is None:
+            self.peterfmu_error = False  # the shim reads the flag after a get in this mode
+            if any(vr in self._output_vrs for vr in vrs):
+                st = self._stepper_of()
+                self._y = st.y.tolist() if st is not None else [0.0] * len(OUTPUTS)
         return super().get_real(vrs)
 
     # --- FMU state: the model's own state vector, not only the registered variables --------------
@@ -216,9 +248,20 @@ class PendulumSlave(RejectingSlave):
         return state
 
     def _set_fmu_state(self, state):
+        """Restore variables, inputs and the dynamic state; the parameters restored are the ones
+        stepped with (the matrices are rebuilt when they differ from the instance's own)."""
         state = dict(state)
         x, u, y = state.pop("_x", None), state.pop("_u", None), state.pop("_y", None)
+        before = {p.name: getattr(self, p.name) for p in self._rows}
         super()._set_fmu_state(state)
+        if u is not None:
+            self._u[:] = u
+        if self._stepper is not None and before != {p.name: getattr(self, p.name) for p in self._rows}:
+            self.peterfmu_error = False
+            st = self._stepper_of(x)
+            if st is None:
+                return
+            self._stepper = st
         if x is not None and self._stepper is not None:
             self._stepper.x = np.array(x, dtype=float)
         if u is not None:
@@ -249,6 +292,8 @@ class PendulumSlave(RejectingSlave):
             if row is not None:
                 real.set("min", f"{row.lower:.16g}")
                 real.set("max", f"{row.upper:.16g}")
+                if row.derived:  # the getter reads the value in use; the start is "follow" (derived_note)
+                    real.set("start", "0.0")
         # UnitDefinitions come right after the CoSimulation element (FMI 2.0 schema order)
         unit_defs = Element("UnitDefinitions")
         for unit in sorted(used):

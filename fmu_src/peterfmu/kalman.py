@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .model import OUTPUTS
-from .statespace import zoh
+from .statespace import _phi1, zoh
 
 
 @dataclass(frozen=True)
@@ -118,23 +118,6 @@ class Discrete:
     channels: tuple
     states: tuple = field(default_factory=tuple)
     n_physical: int = 0
-
-
-def _phi1(z):
-    """(e^z - 1) / z for complex z, accurate near 0 (its Taylor series where |z| < 0.5)."""
-    z = np.asarray(z, complex)
-    out = np.empty_like(z)
-    small = np.abs(z) < 0.5
-    zs = z[small]
-    term = np.ones_like(zs)
-    acc = np.ones_like(zs)
-    for k in range(2, 20):
-        term = term * zs / k
-        acc = acc + term
-    out[small] = acc
-    zb = z[~small]
-    out[~small] = np.expm1(zb) / zb
-    return out
 
 
 def _eig(A):

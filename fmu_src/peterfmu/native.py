@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import re
+import shutil
 import subprocess
 import tempfile
 from pathlib import Path
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .fastlik import SOURCES as LIKELIHOOD_SOURCES
-from .parameters import Param, Values, table
+from .parameters import Param, Values, derived_note, table
 
 SOURCES = Path(__file__).resolve().parent / "native"
 MODEL_INDEX = {"single": 0, "double": 1}
@@ -49,8 +50,28 @@ def params_header(model: str, effects=()) -> str:
         out.append(f'    {{"{p.name}", {start!r}, {float(p.lower)!r}, {float(p.upper)!r}, {int(p.lower_open)}, '
                    f'{int(p.upper_open)}, {int(p.kind == "bool")}, "{p.unit}", {_c_string(p.description)}, '
                    f'"{p.derived}"}},')
-    out += ["};", "", "#endif", ""]
+    out += ["};", "", "/* nominal magnitudes of the continuous states (q, then q'), see state_nominals() */",
+            "static const double PF_NOMINALS[PF_NSTATES] = {"
+            + ", ".join(f"{v!r}" for v in state_nominals(model)) + "};", "", "#endif", ""]
     return "\n".join(out)
+
+
+NOMINAL_ANGLE = 1e-6
+"""Nominal magnitude [rad] of an angular coordinate: the smallest amplitude of a real pendulum's
+motion the model-exchange FMU is meant to resolve (solvers scale their absolute tolerance by it)."""
+NOMINAL_LENGTH = 1e-12
+"""Nominal magnitude [m] of a fibre elongation."""
+
+
+def state_nominals(model: str) -> list:
+    """Nominal magnitudes of the continuous states [q, q']: NOMINAL_ANGLE or NOMINAL_LENGTH per
+    coordinate, times its own frequency sqrt(K_ii / M_ii) [rad/s] for its rate (default values).
+    fmpy's CVode takes atol = rtol * nominal: with nominals of 1 a 1e-5 rad swing was swamped."""
+    from .model import assemble, coordinates
+    lin = assemble(model)
+    q = [NOMINAL_LENGTH if c.startswith("delta") else NOMINAL_ANGLE for c in coordinates(model)]
+    w = np.sqrt(np.abs(np.diag(lin.K) / np.diag(lin.M)))
+    return [float(v) for v in q] + [float(v * wi) for v, wi in zip(q, w)]
 
 
 def _c_string(text: str) -> str:
@@ -144,13 +165,13 @@ def _model_description(model: str, effects=()) -> str:
     ident = FMU_NAMES[model]
     var, units = [], set()
     for i, p in enumerate(rs):
-        desc = p.description + (f" (follows {p.derived} unless set)" if p.derived else "")
+        desc = p.description + (derived_note(p) if p.derived else "")
         if p.kind == "bool":
             var.append(f'<ScalarVariable name="{p.name}" valueReference="{i}" description={quoteattr(desc)} '
                        f'causality="parameter" variability="fixed"><Boolean start="{str(bool(p.default)).lower()}"/>'
                        "</ScalarVariable>")
             continue
-        start = Values(model, {}).values[p.name] if p.derived else p.default
+        start = 0.0 if p.derived else p.default
         unit = f' unit="{p.unit}"' if p.unit != "1" else ""
         units.add(p.unit)
         var.append(f'<ScalarVariable name="{p.name}" valueReference="{i}" description={quoteattr(desc)} '
@@ -173,10 +194,12 @@ def _model_description(model: str, effects=()) -> str:
     coords = coordinates(model)
     ns = 2 * len(coords)
     names = [f"q.{c}" for c in coords] + [f"qdot.{c}" for c in coords]
+    nominal = state_nominals(model)
     for k, sname in enumerate(names):
         var.append(f'<ScalarVariable name="{sname}" valueReference="{n + 12 + k}" description="continuous state: '
                    f'{"coordinate" if k < ns // 2 else "rate"} {coords[k % (ns // 2)]}, from equilibrium" '
-                   'causality="local" variability="continuous" initial="calculated"><Real/></ScalarVariable>')
+                   'causality="local" variability="continuous" initial="calculated">'
+                   f'<Real nominal="{nominal[k]!r}"/></ScalarVariable>')
     for k, sname in enumerate(names):
         var.append(f'<ScalarVariable name="der({sname})" valueReference="{n + 12 + ns + k}" '
                    f'causality="local" variability="continuous" initial="calculated">'
@@ -193,15 +216,21 @@ def _model_description(model: str, effects=()) -> str:
             f'rigid-body dynamics, exact zero-order-hold stepping" generationTool="peterfmu {__version__}" '
             'variableNamingConvention="flat" numberOfEventIndicators="0">\n'
             f'<ModelExchange modelIdentifier="{ident}" canGetAndSetFMUstate="true" canSerializeFMUstate="true" '
-            'canNotUseMemoryManagementFunctions="true" completedIntegratorStepNotNeeded="true"/>\n'
+            f'canNotUseMemoryManagementFunctions="true" completedIntegratorStepNotNeeded="true">{SOURCE_FILES}'
+            '</ModelExchange>\n'
             f'<CoSimulation modelIdentifier="{ident}" canHandleVariableCommunicationStepSize="true" '
-            'canGetAndSetFMUstate="true" canSerializeFMUstate="true" canNotUseMemoryManagementFunctions="true"/>\n'
+            f'canGetAndSetFMUstate="true" canSerializeFMUstate="true" canNotUseMemoryManagementFunctions="true">'
+            f'{SOURCE_FILES}</CoSimulation>\n'
             f"<UnitDefinitions>{unit_defs}</UnitDefinitions>\n"
-            '<DefaultExperiment startTime="0.0" stopTime="1000.0" stepSize="0.04"/>\n'
+            '<DefaultExperiment startTime="0.0" stopTime="1000.0" stepSize="0.04" tolerance="1e-09"/>\n'
             "<ModelVariables>\n" + "\n".join(var) + "\n</ModelVariables>\n"
             f"<ModelStructure><Outputs>{unknowns}</Outputs><Derivatives>{derivs}</Derivatives>"
             f"<InitialUnknowns>{initial}</InitialUnknowns></ModelStructure>\n</fmiModelDescription>\n")
 
+
+SOURCE_FILES = ("<SourceFiles><File name=\"fmi2.c\"/><File name=\"peterfmu_model.c\"/>"
+                "<File name=\"peterfmu_kinematics.c\"/></SourceFiles>")
+"""What an importer compiles (fmpy compile): the FMI 2.0 wrapper and the model; headers beside them."""
 
 _FMI = {  # per FMI version: wrapper source, modelDescription, binary folder, headers shipped
     2: ("fmi2.c", lambda m, e: _model_description(m, e), "linux64", "fmi2*.h"),
@@ -236,13 +265,16 @@ def _build(out, models, effects, fmi: int) -> list[Path]:
                             str(d / wrapper), str(d / "peterfmu_model.c"), str(d / "peterfmu_kinematics.c"), "-lm"],
                            check=True, capture_output=True, text=True)
             path = out / f"{ident}.fmu"
-            with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
-                z.writestr("modelDescription.xml", describe(model, effects))
+            partial = Path(tmp) / path.name  # written whole, then moved: a failure leaves no empty FMU
+            description = describe(model, effects)
+            with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
+                z.writestr("modelDescription.xml", description)
                 z.write(lib, f"binaries/{platform}/{ident}.so")
                 for f in sorted(d.iterdir()):
                     z.write(f, f"sources/{f.name}")
                 if fmi == 3:
                     z.writestr("sources/buildDescription.xml", BUILD_DESCRIPTION.format(ident=ident))
+            shutil.move(partial, path)
         written.append(path)
     return written
 
@@ -292,11 +324,11 @@ def _model_description3(model: str, effects=()) -> str:
     ident = FMU_NAMES[model]
     n, ns = len(rs), 2 * (4 if model == "single" else 8)
     vr_time = n + 12 + 2 * ns
-    defaults = Values(model, {}).values
+    defaults = Values(model, {}, extra=tuple(rs[len(table(model)):])).values
     var, units = [f'<Float64 name="time" valueReference="{vr_time}" causality="independent" '
                   'variability="continuous" description="simulation time"/>'], set()
     for i, p in enumerate(rs):
-        desc = quoteattr(p.description + (f" (follows {p.derived} unless set)" if p.derived else ""))
+        desc = quoteattr(p.description + (derived_note(p) if p.derived else ""))
         if p.kind == "bool":
             var.append(f'<Boolean name="{p.name}" valueReference="{i}" description={desc} causality="parameter" '
                        f'variability="fixed" start="{str(bool(p.default)).lower()}"/>')
@@ -304,7 +336,8 @@ def _model_description3(model: str, effects=()) -> str:
         unit = f' unit="{p.unit}"' if p.unit != "1" else ""
         units.add(p.unit)
         var.append(f'<Float64 name="{p.name}" valueReference="{i}" description={desc} causality="parameter" '
-                   f'variability="fixed" start="{float(defaults[p.name])!r}"{unit} min="{float(p.lower)!r}" '
+                   f'variability="fixed" start="{0.0 if p.derived else float(defaults[p.name])!r}"{unit} '
+                   f'min="{float(p.lower)!r}" '
                    f'max="{float(p.upper)!r}"/>')
     for k, (name, u) in enumerate(zip(INPUTS, INPUT_UNITS)):
         units.add(u)

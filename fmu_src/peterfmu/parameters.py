@@ -262,6 +262,12 @@ def check_consistency(v: dict) -> None:
                              f"allowed l_c > l0 = {v['l0']!r} m")
 
 
+def derived_note(p) -> str:
+    """What an FMU's description says of a parameter that follows others by default (l_c): its
+    start value 0 means "follow", so a host that writes every start value does not freeze it."""
+    return f" (0, its start value: follows {p.derived}; a positive value sets it; read: the value in use)"
+
+
 def parse_assignment(text: str, model: str = "single", extra=()) -> tuple[str, float | bool]:
     """Parse ``NAME=VALUE`` (from ``--set``) against the table.
 

@@ -23,7 +23,10 @@
 #define VR_DER (VR_STATE + PF_NSTATES)
 #define NS (2 * PF_MAX_COORDS)
 
+#define PF_STATE_MAGIC (0x50464d5500000000ull + 65536u * PF_NPARAMS + 256u * PF_MODEL + NS) /* an instance or state of this model */
+
 typedef struct {
+    unsigned long long magic;
     fmi2CallbackFunctions cb;
     char name[256];
     double v[PF_NPARAMS];
@@ -128,6 +131,7 @@ fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, f
 {
     (void)guid; (void)res; (void)visible; (void)logging;
     Inst *c = calloc(1, sizeof *c);
+    if (c != NULL) c->magic = PF_STATE_MAGIC;
     if (!c) return NULL;
     if (cb) c->cb = *cb;
     snprintf(c->name, sizeof c->name, "%s", name ? name : "instance");
@@ -157,9 +161,22 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component comp)
 {
     Inst *c = comp;
     c->initialized = 0;
-    if (!c->set[PF_l_c]) c->v[PF_l_c] = c->v[PF_l0] + c->v[PF_l1]; /* l_c follows l0 + l1 unless set */
+    if (c->v[PF_l_c] == 0.0) c->v[PF_l_c] = c->v[PF_l0] + c->v[PF_l1]; /* 0 (its start): l_c follows l0 + l1 */
     if (check_all(c) != 0) return fmi2Error;
-    if (pf_assemble(PF_MODEL, c->v, c->A, c->B, c->C, NULL) != 0) {
+    int rc = pf_assemble(PF_MODEL, c->v, c->A, c->B, c->C, NULL);
+    if (rc == -2) {
+        char masses[256] = "";
+        static const char *const names[] = {"m", "I11", "I22", "I33", "a_m", "a_I11", "a_I22", "a_I33"};
+        for (int k = 0; k < (PF_MODEL == 0 ? 4 : 8); k++)
+            for (int i = 0; i < PF_NPARAMS; i++)
+                if (!strcmp(PF_TABLE[i].name, names[k]))
+                    snprintf(masses + strlen(masses), sizeof masses - strlen(masses), "%s%s = %g", *masses ? ", " : "",
+                             names[k], c->v[i]);
+        logf_(c, fmi2Error, "%s: the model is singular at these values (%s; mass matrix condition number above "
+              "%g): allowed masses and inertias that keep it below", c->name, masses, PF_SINGULAR_COND);
+        return fmi2Error;
+    }
+    if (rc != 0) {
         logf_(c, fmi2Error, "%s: no static equilibrium found near the untilted pendulum", c->name);
         return fmi2Error;
     }
@@ -200,8 +217,7 @@ fmi2Status fmi2GetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t
     Inst *c = comp;
     for (size_t i = 0; i < n; i++) {
         unsigned r = vr[i];
-        if (r < PF_NPARAMS) value[i] = (r == PF_l_c && !c->set[r] && !c->initialized) ? c->v[PF_l0] + c->v[PF_l1]
-                                                                                      : c->v[r];
+        if (r < PF_NPARAMS) value[i] = (r == PF_l_c && c->v[r] == 0.0) ? c->v[PF_l0] + c->v[PF_l1] : c->v[r];
         else if (r < VR_OUT) value[i] = c->u[r - VR_IN];
         else if (r < VR_OUT + PF_OUTPUTS) {
             if (c->dirty) { outputs(c); c->dirty = 0; } /* model exchange: states set since */
@@ -222,7 +238,11 @@ fmi2Status fmi2SetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t
     Inst *c = comp;
     for (size_t i = 0; i < n; i++) {
         unsigned r = vr[i];
-        if (r < PF_NPARAMS && !PF_TABLE[r].is_bool) {
+        if (r < PF_NPARAMS && !PF_TABLE[r].is_bool && c->initialized) {
+            logf_(c, fmi2Error, "%s: %s is a fixed parameter: set it before fmi2ExitInitializationMode (or after "
+                  "fmi2Reset)", c->name, PF_TABLE[r].name);
+            return fmi2Error;
+        } else if (r < PF_NPARAMS && !PF_TABLE[r].is_bool) {
             c->v[r] = value[i];
             c->set[r] = 1;
         } else if (r >= VR_IN && r < VR_OUT) {
@@ -254,6 +274,11 @@ fmi2Status fmi2SetBoolean(fmi2Component comp, const fmi2ValueReference vr[], siz
     for (size_t i = 0; i < n; i++) {
         if (vr[i] >= PF_NPARAMS || !PF_TABLE[vr[i]].is_bool) {
             logf_(c, fmi2Error, "%s: value reference %u is not a Boolean", c->name, vr[i]);
+            return fmi2Error;
+        }
+        if (c->initialized) {
+            logf_(c, fmi2Error, "%s: %s is a fixed parameter: set it before fmi2ExitInitializationMode (or after "
+                  "fmi2Reset)", c->name, PF_TABLE[vr[i]].name);
             return fmi2Error;
         }
         c->v[vr[i]] = value[i] ? 1.0 : 0.0;
@@ -336,11 +361,21 @@ fmi2Status fmi2GetFMUstate(fmi2Component comp, fmi2FMUstate *s)
 fmi2Status fmi2SetFMUstate(fmi2Component comp, fmi2FMUstate s)
 {
     Inst *c = comp;
+    if (s == NULL || ((const Inst *)s)->magic != PF_STATE_MAGIC) {
+        logf_(c, fmi2Error, "%s: not an FMU state of this model", c->name);
+        return fmi2Error;
+    }
+    /* the state's numbers only: this instance keeps its own name and callbacks (FMI 2.0 and 3.0
+     * loggers), which in a copy may belong to an instance freed since or to another process */
     fmi2CallbackFunctions cb = c->cb;
     char name[256];
+    void (*log3)(void *, int, const char *, const char *) = c->log3;
+    void *env3 = c->env3;
     memcpy(name, c->name, sizeof name);
     memcpy(c, s, sizeof(Inst));
     c->cb = cb;
+    c->log3 = log3;
+    c->env3 = env3;
     memcpy(c->name, name, sizeof name);
     return fmi2OK;
 }
@@ -365,9 +400,16 @@ fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], 
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n, fmi2FMUstate *s)
 {
     if (n != sizeof(Inst)) { logf_(c, fmi2Error, "%s: serialized state of %zu bytes: allowed %zu", ((Inst *)c)->name, n, sizeof(Inst)); return fmi2Error; }
+    if (((const Inst *)b)->magic != PF_STATE_MAGIC) {
+        logf_(c, fmi2Error, "%s: not a serialized state of this model", ((Inst *)c)->name);
+        return fmi2Error;
+    }
     Inst *copy = malloc(sizeof(Inst));
     if (!copy) return fmi2Error;
     memcpy(copy, b, sizeof(Inst));
+    memset(&copy->cb, 0, sizeof copy->cb); /* pointers of the process that wrote it: never used */
+    copy->log3 = NULL;
+    copy->env3 = NULL;
     *s = copy;
     return fmi2OK;
 }
@@ -458,6 +500,10 @@ fmi2Status fmi2GetContinuousStates(fmi2Component comp, fmi2Real x[], size_t n)
 fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component comp, fmi2Real x[], size_t n)
 {
     Inst *c = comp;
-    for (size_t i = 0; i < n; i++) x[i] = 1.0;
-    return (int)n == c->ns ? fmi2OK : fmi2Error;
+    if ((int)n != c->ns) {
+        logf_(c, fmi2Error, "%s: %zu nominals asked: allowed %d", c->name, n, c->ns);
+        return fmi2Error;
+    }
+    memcpy(x, PF_NOMINALS, sizeof(double) * n);  /* generated: the states' magnitudes, not 1 */
+    return fmi2OK;
 }

@@ -21,6 +21,14 @@
  * the process (this library pins itself). shim_logger passes a message on only
  * to a live instance's logger, formatted and with "%s". No physics and no
  * model state live here.
+ *
+ * What the standard forbids is refused here, with fmi2Error and a message, before pythonfmu sees
+ * it (pythonfmu raises, which is fmi2Fatal, and a corrupt state corrupted its instance): a value
+ * reference the FMU does not have or of another type, a set on an output, a set of a fixed
+ * parameter after initialization, and an FMU state that is not one of this model's. The variables' table and the model's tag come from
+ * peterfmu_shim.h, written by peterfmu build from the modelDescription. FMU states are wrapped
+ * (a magic number and the tag before pythonfmu's pointer); serialized states carry a header
+ * (magic, tag, length, checksum) before pythonfmu's bytes.
  */
 #define _GNU_SOURCE
 #include <dlfcn.h>
@@ -32,6 +40,9 @@
 
 #include "fmi2Functions.h"
 
+#ifndef PETERFMU_INNER
+#include "peterfmu_shim.h" /* written by peterfmu build beside this file (sources/): the two defines */
+#endif
 #ifndef PETERFMU_INNER
 #error define PETERFMU_INNER, the file name of the pythonfmu library
 #endif
@@ -113,6 +124,7 @@ typedef struct Record {
     fmi2CallbackLogger logger;
     fmi2ComponentEnvironment environment;
     char name[256];
+    int initialized; /* after a successful fmi2ExitInitializationMode, until fmi2Reset */
 } Record;
 
 static Record *live = NULL;
@@ -146,6 +158,76 @@ static void shim_logger(fmi2ComponentEnvironment env, fmi2String name, fmi2Statu
 }
 
 static fmi2CallbackFunctions shim_callbacks = {shim_logger, calloc, free, NULL, NULL};
+
+static Record *record_of(fmi2Component c)
+{
+    Record *hit = NULL;
+    pthread_mutex_lock(&live_lock);
+    for (Record *r = live; r != NULL && hit == NULL; r = r->next)
+        if (r->alive && r->component == c) hit = r;
+    pthread_mutex_unlock(&live_lock);
+    return hit;
+}
+
+/* log at error status to the instance's host logger and return fmi2Error */
+static fmi2Status reject(fmi2Component c, const char *fmt, ...)
+{
+    char text[1024];
+    va_list args;
+    va_start(args, fmt);
+    vsnprintf(text, sizeof text, fmt, args);
+    va_end(args);
+    Record *r = record_of(c);
+    if (r != NULL && r->logger != NULL)
+        r->logger(r->environment, r->name, fmi2Error, "logStatusError", "%s", text);
+    else
+        fprintf(stderr, "[peterfmu] %s\n", text);
+    return fmi2Error;
+}
+
+/* PF_VR_TYPE: 'R' Real, 'I' Integer, 'B' Boolean, 'S' String, 0 none; PF_VR_KIND: 'p' fixed parameter, 'i' input,
+ * 'o' read only (output, local); PF_VR_NAME: the variable's name (peterfmu_shim.h) */
+static fmi2Status check_vrs(fmi2Component c, const fmi2ValueReference vr[], size_t n, char type, int set,
+                            const char *fn)
+{
+    if (c == NULL) return fmi2Error;
+    if (n > 0 && vr == NULL) return reject(c, "%s: value references NULL for %zu values", fn, n);
+    Record *r = set ? record_of(c) : NULL;
+    for (size_t k = 0; k < n; k++) {
+        if (vr[k] >= PF_NVR || PF_VR_TYPE[vr[k]] == 0)
+            return reject(c, "%s: value reference %u is not a variable of this FMU: allowed 0 to %d", fn,
+                          (unsigned)vr[k], PF_NVR - 1);
+        if (PF_VR_TYPE[vr[k]] != type)
+            return reject(c, "%s: %s (value reference %u) is a %s variable", fn, PF_VR_NAME[vr[k]],
+                          (unsigned)vr[k], PF_VR_TYPE[vr[k]] == 'R' ? "Real" : PF_VR_TYPE[vr[k]] == 'I' ? "Integer"
+                          : PF_VR_TYPE[vr[k]] == 'B' ? "Boolean" : "String");
+        if (set && PF_VR_KIND[vr[k]] == 'o')
+            return reject(c, "%s: %s is an output: allowed to set the parameters and the inputs", fn,
+                          PF_VR_NAME[vr[k]]);
+        if (set && PF_VR_KIND[vr[k]] == 'p' && r != NULL && r->initialized)
+            return reject(c, "%s: %s is a fixed parameter: set it before fmi2ExitInitializationMode (or after "
+                          "fmi2Reset)", fn, PF_VR_NAME[vr[k]]);
+    }
+    return fmi2OK;
+}
+
+#define CHECKED(name, ctype, type, set, cv)                                                         \
+    fmi2Status name(fmi2Component c, const fmi2ValueReference vr[], size_t n, cv ctype v[])         \
+    {                                                                                               \
+        typedef fmi2Status (*fn_t)(fmi2Component, const fmi2ValueReference[], size_t, cv ctype[]); \
+        static fn_t fn = NULL;                                                                      \
+        fmi2Status st = check_vrs(c, vr, n, type, set, #name);                                      \
+        if (st != fmi2OK) return st;                                                                \
+        if (n == 0) return fmi2OK;                                                                  \
+        if (fn == NULL) fn = (fn_t)inner(#name);                                                    \
+        if (fn == NULL) return fmi2Error;                                                           \
+        st = fn(c, vr, n, v);                                                                       \
+        if (!(set) && type == 'R') { /* outputs before initialization: computed, may be refused */  \
+            Record *rec = record_of(c);                                                             \
+            if (rec != NULL && !rec->initialized) return raised(c, st);                             \
+        }                                                                                           \
+        return st;                                                                                  \
+    }
 
 fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, fmi2String res,
                               const fmi2CallbackFunctions *cb, fmi2Boolean visible, fmi2Boolean logging)
@@ -195,32 +277,160 @@ FORWARD(fmi2Status, fmi2Error, fmi2SetupExperiment,
         (c, td, tol, t0, sd, t1))
 FORWARD(fmi2Status, fmi2Error, fmi2EnterInitializationMode, (fmi2Component c), (c))
 FORWARD(fmi2Status, fmi2Error, fmi2Terminate, (fmi2Component c), (c))
-FORWARD(fmi2Status, fmi2Error, fmi2Reset, (fmi2Component c), (c))
-FORWARD(fmi2Status, fmi2Error, fmi2GetReal,
-        (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real v[]), (c, vr, n, v))
-FORWARD(fmi2Status, fmi2Error, fmi2GetInteger,
-        (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Integer v[]), (c, vr, n, v))
-FORWARD(fmi2Status, fmi2Error, fmi2GetBoolean,
-        (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[]), (c, vr, n, v))
-FORWARD(fmi2Status, fmi2Error, fmi2GetString,
-        (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2String v[]), (c, vr, n, v))
-FORWARD(fmi2Status, fmi2Error, fmi2SetReal,
-        (fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Real v[]), (c, vr, n, v))
-FORWARD(fmi2Status, fmi2Error, fmi2SetInteger,
-        (fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Integer v[]), (c, vr, n, v))
-FORWARD(fmi2Status, fmi2Error, fmi2SetBoolean,
-        (fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Boolean v[]), (c, vr, n, v))
-FORWARD(fmi2Status, fmi2Error, fmi2SetString,
-        (fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2String v[]), (c, vr, n, v))
-FORWARD(fmi2Status, fmi2Error, fmi2GetFMUstate, (fmi2Component c, fmi2FMUstate *s), (c, s))
-FORWARD(fmi2Status, fmi2Error, fmi2SetFMUstate, (fmi2Component c, fmi2FMUstate s), (c, s))
-FORWARD(fmi2Status, fmi2Error, fmi2FreeFMUstate, (fmi2Component c, fmi2FMUstate *s), (c, s))
-FORWARD(fmi2Status, fmi2Error, fmi2SerializedFMUstateSize,
-        (fmi2Component c, fmi2FMUstate s, size_t *n), (c, s, n))
-FORWARD(fmi2Status, fmi2Error, fmi2SerializeFMUstate,
-        (fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t n), (c, s, b, n))
-FORWARD(fmi2Status, fmi2Error, fmi2DeSerializeFMUstate,
-        (fmi2Component c, const fmi2Byte b[], size_t n, fmi2FMUstate *s), (c, b, n, s))
+fmi2Status fmi2Reset(fmi2Component c)
+{
+    static fmi2ResetTYPE *fn = NULL;
+    if (fn == NULL) fn = (fmi2ResetTYPE *)inner("fmi2Reset");
+    if (fn == NULL) return fmi2Error;
+    fmi2Status st = fn(c);
+    Record *r = record_of(c);
+    if (r != NULL && (st == fmi2OK || st == fmi2Warning)) r->initialized = 0;
+    return st;
+}
+CHECKED(fmi2GetReal, fmi2Real, 'R', 0, )
+CHECKED(fmi2GetInteger, fmi2Integer, 'I', 0, )
+CHECKED(fmi2GetBoolean, fmi2Boolean, 'B', 0, )
+CHECKED(fmi2GetString, fmi2String, 'S', 0, )
+CHECKED(fmi2SetReal, fmi2Real, 'R', 1, const)
+CHECKED(fmi2SetInteger, fmi2Integer, 'I', 1, const)
+CHECKED(fmi2SetBoolean, fmi2Boolean, 'B', 1, const)
+CHECKED(fmi2SetString, fmi2String, 'S', 1, const)
+/* FMU states: a wrapper of pythonfmu's pointer, and a header before its serialized bytes */
+#define STATE_MAGIC 0x5045544552464d55ull /* "PETERFMU" */
+typedef struct {
+    unsigned long long magic, tag;
+    fmi2FMUstate inner;
+} State;
+typedef struct {
+    unsigned long long magic, tag, length, checksum;
+} Header;
+
+static unsigned long long checksum(const fmi2Byte *b, size_t n)
+{
+    unsigned long long h = 1469598103934665603ull; /* FNV-1a */
+    for (size_t k = 0; k < n; k++) h = (h ^ (unsigned char)b[k]) * 1099511628211ull;
+    return h;
+}
+
+static fmi2Status unwrap(fmi2Component c, fmi2FMUstate s, State **out, const char *fn)
+{
+    State *w = s;
+    if (c == NULL) return fmi2Error;
+    if (w == NULL || w->magic != STATE_MAGIC) return reject(c, "%s: not an FMU state of a peterfmu FMU", fn);
+    if (w->tag != PETERFMU_MODEL_TAG)
+        return reject(c, "%s: an FMU state of another model (this is %s)", fn, PETERFMU_MODEL_NAME);
+    *out = w;
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s)
+{
+    static fmi2GetFMUstateTYPE *fn = NULL;
+    if (c == NULL || s == NULL) return fmi2Error;
+    if (fn == NULL) fn = (fmi2GetFMUstateTYPE *)inner("fmi2GetFMUstate");
+    if (fn == NULL) return fmi2Error;
+    State *w = *s; /* an existing state of ours is updated in place (FMI 2.0) */
+    fmi2FMUstate in = NULL;
+    if (w != NULL) {
+        if (unwrap(c, w, &w, "fmi2GetFMUstate") != fmi2OK) return fmi2Error;
+        in = w->inner;
+    }
+    fmi2Status st = fn(c, &in);
+    if (st != fmi2OK && st != fmi2Warning) return st;
+    if (w == NULL) {
+        w = calloc(1, sizeof *w);
+        if (w == NULL) return reject(c, "fmi2GetFMUstate: out of memory");
+        w->magic = STATE_MAGIC;
+        w->tag = PETERFMU_MODEL_TAG;
+    }
+    w->inner = in;
+    *s = w;
+    return st;
+}
+
+fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s)
+{
+    static fmi2SetFMUstateTYPE *fn = NULL;
+    State *w;
+    if (unwrap(c, s, &w, "fmi2SetFMUstate") != fmi2OK) return fmi2Error;
+    if (fn == NULL) fn = (fmi2SetFMUstateTYPE *)inner("fmi2SetFMUstate");
+    return fn == NULL ? fmi2Error : raised(c, fn(c, w->inner));
+}
+
+fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s)
+{
+    static fmi2FreeFMUstateTYPE *fn = NULL;
+    State *w;
+    if (s == NULL || *s == NULL) return fmi2OK;
+    if (unwrap(c, *s, &w, "fmi2FreeFMUstate") != fmi2OK) return fmi2Error;
+    if (fn == NULL) fn = (fmi2FreeFMUstateTYPE *)inner("fmi2FreeFMUstate");
+    fmi2Status st = fn == NULL ? fmi2Error : fn(c, &w->inner);
+    w->magic = 0;
+    free(w);
+    *s = NULL;
+    return st;
+}
+
+fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *n)
+{
+    static fmi2SerializedFMUstateSizeTYPE *fn = NULL;
+    State *w;
+    if (n == NULL) return fmi2Error;
+    if (unwrap(c, s, &w, "fmi2SerializedFMUstateSize") != fmi2OK) return fmi2Error;
+    if (fn == NULL) fn = (fmi2SerializedFMUstateSizeTYPE *)inner("fmi2SerializedFMUstateSize");
+    if (fn == NULL) return fmi2Error;
+    fmi2Status st = fn(c, w->inner, n);
+    *n += sizeof(Header);
+    return st;
+}
+
+fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t n)
+{
+    static fmi2SerializeFMUstateTYPE *fn = NULL;
+    State *w;
+    if (unwrap(c, s, &w, "fmi2SerializeFMUstate") != fmi2OK) return fmi2Error;
+    if (b == NULL || n < sizeof(Header))
+        return reject(c, "fmi2SerializeFMUstate: %zu bytes given: allowed fmi2SerializedFMUstateSize's", n);
+    if (fn == NULL) fn = (fmi2SerializeFMUstateTYPE *)inner("fmi2SerializeFMUstate");
+    if (fn == NULL) return fmi2Error;
+    fmi2Status st = fn(c, w->inner, b + sizeof(Header), n - sizeof(Header));
+    if (st != fmi2OK && st != fmi2Warning) return st;
+    Header h = {STATE_MAGIC, PETERFMU_MODEL_TAG, n - sizeof(Header), 0};
+    h.checksum = checksum(b + sizeof(Header), n - sizeof(Header));
+    memcpy(b, &h, sizeof h);
+    return st;
+}
+
+fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n, fmi2FMUstate *s)
+{
+    static fmi2DeSerializeFMUstateTYPE *fn = NULL;
+    Header h;
+    if (c == NULL || s == NULL) return fmi2Error;
+    if (b == NULL || n < sizeof h)
+        return reject(c, "fmi2DeSerializeFMUstate: %zu bytes: not a serialized state of a peterfmu FMU", n);
+    memcpy(&h, b, sizeof h);
+    if (h.magic != STATE_MAGIC)
+        return reject(c, "fmi2DeSerializeFMUstate: not a serialized state of a peterfmu FMU");
+    if (h.tag != PETERFMU_MODEL_TAG)
+        return reject(c, "fmi2DeSerializeFMUstate: a serialized state of another model (this is %s)",
+                      PETERFMU_MODEL_NAME);
+    if (h.length != n - sizeof h || h.checksum != checksum(b + sizeof h, n - sizeof h))
+        return reject(c, "fmi2DeSerializeFMUstate: the serialized state is damaged (its length or checksum "
+                      "differs): allowed the bytes fmi2SerializeFMUstate wrote");
+    if (fn == NULL) fn = (fmi2DeSerializeFMUstateTYPE *)inner("fmi2DeSerializeFMUstate");
+    if (fn == NULL) return fmi2Error;
+    fmi2FMUstate in = NULL;
+    fmi2Status st = fn(c, b + sizeof h, n - sizeof h, &in);
+    if (st != fmi2OK && st != fmi2Warning) return st;
+    State *w = calloc(1, sizeof *w);
+    if (w == NULL) return reject(c, "fmi2DeSerializeFMUstate: out of memory");
+    w->magic = STATE_MAGIC;
+    w->tag = PETERFMU_MODEL_TAG;
+    w->inner = in;
+    *s = w;
+    return st;
+}
+
 FORWARD(fmi2Status, fmi2Error, fmi2GetDirectionalDerivative,
         (fmi2Component c, const fmi2ValueReference u[], size_t nu, const fmi2ValueReference z[], size_t nz,
          const fmi2Real dv[], fmi2Real dz[]), (c, u, nu, z, nz, dv, dz))
@@ -247,7 +457,10 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c)
     static fmi2ExitInitializationModeTYPE *fn = NULL;
     if (fn == NULL) fn = (fmi2ExitInitializationModeTYPE *)inner("fmi2ExitInitializationMode");
     if (fn == NULL) return fmi2Error;
-    return raised(c, fn(c));
+    fmi2Status st = raised(c, fn(c));
+    Record *r = record_of(c);
+    if (r != NULL && (st == fmi2OK || st == fmi2Warning)) r->initialized = 1;
+    return st;
 }
 
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_set_prior)
