@@ -359,3 +359,23 @@ def test_masses_that_make_the_model_singular_are_fmi2error_in_every_fmu(fmu_dir,
         text = " ".join(messages)
         key, value = next(iter(values.items()))
         assert "singular at these values" in text and f"{key} = {value:g}" in text, (path, text)
+
+
+def test_outputs_read_in_initialization_mode_are_the_start_states_in_every_fmu(fmu_dir, native_dir):
+    """FMI: outputs are "calculated" from the start values. Read in initialization mode after
+    theta_start = 1e-5 rad and l0 = 0.8 m, y = l_c theta_start with l_c following l0 + l1, in the
+    pythonfmu, native FMI 2.0 and FMI 3.0 FMUs (they read 0 before)."""
+    for path, fmi3 in ((fmu_dir / "SinglePendulum.fmu", False), (native_dir / "SinglePendulum.fmu", False),
+                       (native_dir / "fmi3" / "SinglePendulum.fmu", True)):
+        f, vr = _instance(path, "i", fmi3=fmi3)
+        f.enterInitializationMode()
+        if fmi3:
+            f.setFloat64([vr["theta_start"], vr["l0"]], [1e-5, 0.8])
+            y, l1 = f.getFloat64([vr["y"]])[0], f.getFloat64([vr["l1"]])[0]
+        else:
+            f.setReal([vr["theta_start"], vr["l0"]], [1e-5, 0.8])
+            y, l1 = f.getReal([vr["y"]])[0], f.getReal([vr["l1"]])[0]
+        assert y == pytest.approx(1e-5 * (0.8 + l1), rel=1e-12), path
+        f.exitInitializationMode()
+        f.terminate()
+        f.freeInstance()

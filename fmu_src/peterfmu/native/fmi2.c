@@ -157,11 +157,31 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean td, fmi2Real tol, fm
 
 fmi2Status fmi2EnterInitializationMode(fmi2Component c) { (void)c; return fmi2OK; }
 
+static fmi2Status build_checked(Inst *c);
+
+/* the model of the parameters as set, its start state and outputs; the effective l_c is kept only
+ * when `commit` (initialization), so that outputs read before it leave a "follow" l_c following */
+static fmi2Status build(Inst *c, int commit)
+{
+    int follow = c->v[PF_l_c] == 0.0;
+    if (follow) c->v[PF_l_c] = c->v[PF_l0] + c->v[PF_l1]; /* 0 (its start): l_c follows l0 + l1 */
+    fmi2Status st = build_checked(c);
+    if (follow && !commit) c->v[PF_l_c] = 0.0;
+    return st;
+}
+
 fmi2Status fmi2ExitInitializationMode(fmi2Component comp)
 {
     Inst *c = comp;
     c->initialized = 0;
-    if (c->v[PF_l_c] == 0.0) c->v[PF_l_c] = c->v[PF_l0] + c->v[PF_l1]; /* 0 (its start): l_c follows l0 + l1 */
+    if (build(c, 1) != fmi2OK) return fmi2Error;
+    c->have_h = 0;
+    c->initialized = 1;
+    return fmi2OK;
+}
+
+static fmi2Status build_checked(Inst *c)
+{
     if (check_all(c) != 0) return fmi2Error;
     int rc = pf_assemble(PF_MODEL, c->v, c->A, c->B, c->C, NULL);
     if (rc == -2) {
@@ -193,8 +213,6 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component comp)
             if (!strcmp(PF_TABLE[i].name, q1)) c->x[n + k] = c->v[i];
         }
     }
-    c->have_h = 0;
-    c->initialized = 1;
     outputs(c);
     return fmi2OK;
 }
@@ -220,6 +238,7 @@ fmi2Status fmi2GetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t
         if (r < PF_NPARAMS) value[i] = (r == PF_l_c && c->v[r] == 0.0) ? c->v[PF_l0] + c->v[PF_l1] : c->v[r];
         else if (r < VR_OUT) value[i] = c->u[r - VR_IN];
         else if (r < VR_OUT + PF_OUTPUTS) {
+            if (!c->initialized && build(c, 0) != fmi2OK) return fmi2Error; /* the start state's outputs */
             if (c->dirty) { outputs(c); c->dirty = 0; } /* model exchange: states set since */
             value[i] = c->y[r - VR_OUT];
         }
