@@ -123,6 +123,17 @@ def test_an_empty_cell_is_a_gap_like_a_written_nan_and_the_split_is_said(tmp_pat
     assert "note: 1 sample(s) with NaN: the record is split into 2 segment(s)" in capsys.readouterr().err
 
 
+def test_a_time_column_in_ms_is_noted(tmp_path, capsys):
+    """Time written in ms (0, 500, 1000, ...) reads as a record sampled every 500 s: analysed as
+    such (the model aliases exactly) and the CLI notes that the time column must be in seconds."""
+    rng = np.random.default_rng(4)
+    rows = [[f"{k * 500}", f"{rng.normal() * 1e-9:.6e}", f"{rng.normal() * 1e-9:.6e}"] for k in range(300)]
+    m = read_measurement(_csv(tmp_path / "ms.csv", rows))
+    assert m.fs == pytest.approx(0.002) and any("if its time column is in ms" in n for n in m.notes)
+    assert main(["compare", str(tmp_path / "ms.csv"), "--json"]) == 0
+    assert "note: time step 500 s" in capsys.readouterr().err
+
+
 FUZZ = textwrap.dedent("""
     import json, sys, time
     import numpy as np, h5py

@@ -115,6 +115,20 @@ def test_steady_gain_and_fold_leave_the_likelihood_of_a_long_record_unchanged(mo
     assert fast.n_obs == ref.n_obs == 6000 * 6 - 30 * 6 - 1
 
 
+def test_the_offsets_sums_over_a_steady_stretch_longer_than_the_filters_memory_are_exact():
+    """A 40 000-sample record at 10 Hz whose steady stretches (one gap) are far longer than the
+    closed loop's memory: the C loop sums the offsets' terms only over that memory (the rest is
+    below 1e-20 of a stretch's start) and still equals the reference's augmented filter to 1e-10."""
+    sys = kalman.discretize(assemble("single", {}), kalman.Noise(), 10.0)
+    y = simulate(sys, 40000, np.random.default_rng(8)) + np.array([3e-7, -2e-7, 1e-7, 4e-6, -1e-6, 2e-6])
+    y[20000:20010] = np.nan
+    fast = kalman.loglike(y, sys)
+    assert 0 < fast.offset_memory < 19000
+    ref = kalman.loglike_reference(y, sys)
+    assert fast.value == pytest.approx(ref.value, rel=1e-10)
+    np.testing.assert_allclose(fast.offsets, ref.offsets, rtol=1e-6, atol=1e-12)
+
+
 def test_offsets_are_estimated_and_innovations_are_white_with_unit_variance():
     """On a record of the model itself (2 h at 2 Hz), the offsets come out within 5 sigma of the
     truth (sigma ~ sensor noise / sqrt(N), generous for the slow modes' share), and each channel's

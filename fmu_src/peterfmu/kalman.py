@@ -277,6 +277,9 @@ class LogLik:
     """Sample from which the steady-state gain ran (-1: never)."""
     offsets: np.ndarray | None = None
     """The offsets' posterior mean [channel units] (the components of beta after ``d1``)."""
+    offset_memory: int = -1
+    """Samples after which the steady filter has forgotten a stretch's start (its closed loop's
+    largest entry below 1e-20): the offsets' sums keep only those (-1: not reached)."""
 
     def scaled(self, c: float) -> float:
         """log L with every noise covariance (Q, R, P0) multiplied by ``c``: the filter's gains are
@@ -447,7 +450,7 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
     n, d = sys.X0.shape
     arrs = [np.ascontiguousarray(a, float) for a in (sys.A, sys.Q, sys.C, sys.R, sys.X0, sys.D, sys.P0)]
     pinf = np.ascontiguousarray(riccati(sys.A, sys.Q, sys.C, sys.R), float) if steady else None
-    out = np.zeros(5)
+    out = np.zeros(6)
     beta = np.zeros(max(d - sys.d1, 1))
     innov = np.empty((N, p)) if keep else None
     terms = np.empty(N) if keep else None
@@ -469,7 +472,7 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
                                     "components: at most 64 and 256)")
     m = int(out[2])
     return LogLik(-0.5 * ((m - d) * math.log(2 * math.pi) + out[0] + out[1]), m, d, float(out[1]), float(out[0]),
-                  innov, terms, int(out[3]), int(out[4]), beta[:d - sys.d1].copy())
+                  innov, terms, int(out[3]), int(out[4]), beta[:d - sys.d1].copy(), int(out[5]))
 
 
 def without_offsets(sys: Discrete) -> Discrete:

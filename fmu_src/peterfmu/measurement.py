@@ -36,6 +36,9 @@ MAX_TRANSLATION = 0.05
 MAX_ANGLE = 1.0
 """Largest |theta|, |eta|, |phi| [rad] accepted (a larger one is most likely in degrees)."""
 UNIFORM_RTOL = 1e-6
+SLOW_STEP = 10.0
+"""A time step [s] from which the reader notes that the time column must be in seconds (a file
+written in ms reads as a record sampled a thousand times too slowly)."""
 MIN_SAMPLES = 128
 """Fewest samples in the longest stretch without gaps: the Welch spectra the fits start from (8
 segments) need segments of 16 or more."""
@@ -145,6 +148,9 @@ def _validate(path, names, time, columns, gaps):
         ordered[name] = v
     ok = np.all(np.isfinite(np.column_stack(list(ordered.values()))), axis=1)
     notes = []
+    if step >= SLOW_STEP:
+        notes.append(f"time step {step:g} s ({1 / step:.3g} Hz): the record is read in seconds; if its time column "
+                     "is in ms, convert it to s")
     if ok.all():
         segments = [(0, len(time))]
     else:

@@ -22,11 +22,13 @@
  * N + 1 when the record does not determine beta, or -1 on bad sizes or no memory, or -2 when the
  * steady closed loop has a unit pole (I - Phi singular) or lvbuf is missing.
  * out: [log det (sum log det F_k + log det S), quadratic (sum v' F^-1 v - s' S^-1 s), finite
- * samples, sample of the fold (-1: none), sample of the steady state (-1: none)]; beta_out: the
+ * samples, sample of the fold (-1: none), sample of the steady state (-1: none), samples after which the
+ * steady filter forgets a stretch's start (-1: not reached or not needed)]; beta_out: the
  * offsets' posterior mean (d - d1); innov (N x p, may be NULL): each channel's innovation over its
  * own standard deviation, v_kc / sqrt(F_k,cc) (NaN where missing, and before the start is folded
  * in); terms (N, may be NULL): each sample's -1/2 (log det F_k + v_k' F_k^-1 v_k) (NaN likewise).
  */
+#include <limits.h>
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -240,9 +242,9 @@ static int gsolve(double *M, double *B, int n, int c)
  *   Am  <- Am* + Phi^ns Delta,
  * S1 = sum_{j<ns} Phi^j, S2 = sum_{j<ns} Phi'^j H'H Phi^j by binary doubling (log2 ns products).
  * The columns are [lo, d) of Am (n x d), S (d x d), s (d). work: 11 n^2 + 2 n c + n p + 2 n doubles. */
-static void flush_offsets(int n, int p, int d, int lo, long k0, long ns, const double *lvbuf, const double *H,
-                          const double *Phi, const double *Amstar, const double *lEstar, double *Am, double *S,
-                          double *s, double *work)
+static void flush_offsets(int n, int p, int d, int lo, long k0, long ns, long J, const double *lvbuf,
+                          const double *sumlv, const double *H, const double *Phi, const double *Amstar,
+                          const double *lEstar, double *Am, double *S, double *s, double *work)
 {
     int c = d - lo;
     if (ns <= 0 || c <= 0) return;
@@ -255,12 +257,11 @@ static void flush_offsets(int n, int p, int d, int lo, long k0, long ns, const d
     }
     for (int i = 0; i < n; i++)
         for (int j = 0; j < c; j++) Delta[i * c + j] = Am[(size_t)i * d + lo + j] - Amstar[i * c + j];
-    /* z = sum_j Phi'^j H' lv_{k0+j}: r = H' lv_j + Phi' r from the last sample back */
+    /* z = sum_j Phi'^j H' lv_{k0+j}: r = H' lv_j + Phi' r from the last sample back; beyond J
+     * samples |Phi^j| < 1e-20 (decay_length), so only the first J are stored and summed */
     memset(r, 0, sizeof(double) * n);
-    double sumlv[64] = {0};
-    for (long j = ns - 1; j >= 0; j--) {
+    for (long j = (ns < J ? ns : J) - 1; j >= 0; j--) {
         const double *lv = lvbuf + (size_t)(k0 + j) * p;
-        for (int q = 0; q < p; q++) sumlv[q] += lv[q];
         for (int i = 0; i < n; i++) {  /* (HT: H', PhiT: Phi', rows contiguous) */
             double t = 0.0;
             const double *hi = HT + (size_t)i * p, *pi = PhiT + (size_t)i * n;
@@ -341,6 +342,26 @@ static void flush_offsets(int n, int p, int d, int lo, long k0, long ns, const d
         for (int j = 0; j < c; j++) Am[(size_t)i * d + lo + j] = Amstar[i * c + j] + X[i * c + j];
 }
 
+/* samples J (a power of 2) after which |Phi^J| (largest entry) is below 1e-20: the closed loop has
+ * forgotten a stretch's start; LONG_MAX if not within 2^40. work: 2 n^2 doubles */
+static long decay_length(int n, const double *Phi, double *work)
+{
+    double *P = work, *T = work + (size_t)n * n;
+    memcpy(P, Phi, sizeof(double) * n * n);
+    for (long J = 1; J < (1L << 40); J *= 2) {
+        double big = 0.0;
+        for (int i = 0; i < n * n; i++) big = fmax(big, fabs(P[i]));
+        if (!(big < 1e-20)) {
+            if (!isfinite(big)) return LONG_MAX;
+        } else {
+            return J;
+        }
+        mm(P, P, T, n, n, n);
+        memcpy(P, T, sizeof(double) * n * n);
+    }
+    return LONG_MAX;
+}
+
 /* the steady-state constants of the offsets: H = Linf^-1 C, Phi = A - AG H, Am* = (I - Phi)^-1 (-AG J),
  * lE* = H Am* + J, J = Linf^-1 D[:, lo:]; 0 if I - Phi is singular. work: n^2 + p doubles */
 static int offset_constants(int n, int p, int d, int lo, const double *A, const double *C, const double *D,
@@ -408,7 +429,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
     memcpy(Am, X0, sizeof(double) * n * d);
     memcpy(P, P0, sizeof(double) * n * n);
     double logdet = 0.0, quad = 0.0, ldinf = 0.0;
-    long n_obs = 0, k_fold = -1, k_steady = -1, k0 = 0, nseg = 0;
+    long n_obs = 0, k_fold = -1, k_steady = -1, k0 = 0, nseg = 0, Jdecay = LONG_MAX;
     int lo = 0;            /* first diffuse column still augmented */
     int steady = 0, have_inf = 0, have_off = 0, have_finf = 0, status = 0;
     double finf[64];
@@ -436,7 +457,8 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             n_obs += p;
             if (terms) terms[k] = -0.5 * (ldinf + q);
             if (c > 0) {  /* the offsets' sums at the stretch's end (flush_offsets) */
-                memcpy(lvbuf + (size_t)k * p, lv, sizeof(double) * p);
+                for (int j = 0; j < p; j++) sumlv[j] += lv[j];
+                if (nseg < Jdecay) memcpy(lvbuf + (size_t)k * p, lv, sizeof(double) * p);
                 nseg++;
             }
             for (int i = 0; i < n; i++) {
@@ -450,7 +472,8 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             continue;
         }
         if (steady) {  /* a missing channel: the stretch's offset sums, back to the covariance recursion */
-            flush_offsets(n, p, d, lo, k0, nseg, lvbuf, Hc, Phi, Amstar, lEstar, Am, S, s, work2);
+            flush_offsets(n, p, d, lo, k0, nseg, Jdecay, lvbuf, sumlv, Hc, Phi, Amstar, lEstar, Am, S, s, work2);
+            memset(sumlv, 0, sizeof(double) * p);
             nseg = 0;
             steady = 0;
             memcpy(P, Pinf, sizeof(double) * n * n);
@@ -596,17 +619,20 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                         break;
                     }
                     have_off = 1;
+                    Jdecay = decay_length(n, Phi, work2);
                 }
                 steady = 1;
                 k0 = k + 1;
                 nseg = 0;
+                memset(sumlv, 0, sizeof(double) * p);
                 if (k_steady < 0) k_steady = k;
             }
         }
     }
     if (!status) {
         int c = d - lo;
-        if (steady) flush_offsets(n, p, d, lo, k0, nseg, lvbuf, Hc, Phi, Amstar, lEstar, Am, S, s, work2);
+        if (steady) flush_offsets(n, p, d, lo, k0, nseg, Jdecay, lvbuf, sumlv, Hc, Phi, Amstar, lEstar, Am, S, s,
+                                  work2);
         (void)c;
         if (lo == 0 && d1 > 0 && d1 < d) {  /* the start never folded in alone: now, then the offsets */
             if (!fold(n, d, 0, d1, d, S, s, a, Am, P, &logdet, &quad, 0.0, work, NULL)) status = N + 1;
@@ -623,6 +649,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
     out[2] = (double)n_obs;
     out[3] = (double)k_fold;
     out[4] = (double)k_steady;
+    out[5] = Jdecay == LONG_MAX ? -1.0 : (double)Jdecay;
     free(mem);
     return status;
 }
