@@ -269,3 +269,16 @@ def test_a_numerical_failure_is_reported_by_the_cli_without_a_traceback(tmp_path
     err = capsys.readouterr().err
     assert "peterfmu compare: error: numerical failure (Matrix is not positive definite)" in err
     assert "Traceback" not in err
+
+
+def test_score_statistics_match_the_likelihood_ratios_near_the_null_and_exist_at_a_bound():
+    """On a null 2 h record (2 Hz) the score statistic of a candidate at the current model is the
+    likelihood ratio of its fit to second order: for the damping (its losses start at the bound 0:
+    one-sided differences) and the kappa_t re-estimate (interior) within 5 % + 0.05; the swing
+    anisotropy at eps = 0 (its angle unseen there) gets a finite statistic, not NaN."""
+    d = diagnose(record(duration=7200.0, fs=2.0, seed=6), names=["swing_anisotropy", "damping", "kappa_t"])
+    by = {c.name: c for c in d.candidates}
+    for name in ("damping", "kappa_t"):
+        assert by[name].score == pytest.approx(by[name].lr, rel=0.05, abs=0.05), name
+    assert np.isfinite(by["swing_anisotropy"].score) and by["swing_anisotropy"].score >= 0
+    assert d.selected == []

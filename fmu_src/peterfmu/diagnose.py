@@ -153,10 +153,14 @@ def hint(freq, chans, modes_hz, model: str, fs: float = np.inf, df: float = 0.0,
 
 
 def score_statistic(pb: Problem, effects, names, params, levels) -> float:
-    """The score statistic of ``names`` at ``params`` with the noise held: g' I^-1 g with g and I
-    the gradient and the negative Hessian of log L in those parameters (central differences with
-    steps of half a standard error, :meth:`peterfmu.exact.Problem._scales`); NaN where undefined
-    (a parameter at a bound)."""
+    """The score statistic of ``names`` at ``params`` with the noise held: g' I^+ g with g and I the
+    gradient and the negative Hessian of log L in those parameters, by differences with steps of
+    half a standard error (:meth:`peterfmu.exact.Problem._scales`): central in the interior,
+    one-sided (x, x + h, x + 2h) at a bound of the range (a loss or an anisotropy of zero, where the
+    null model usually is). At a bound only an ascent into the range counts (the one-sided test: a
+    gradient pointing out of the range contributes nothing); a direction the record does not see
+    there (the anisotropy's angle at zero anisotropy) is left out by the pseudo-inverse. NaN where
+    a probe leaves the model's validity."""
     x0 = np.array([params[n] for n in names], float)
     bounds = [pb.bounds(effects, n) for n in names]
 
@@ -164,39 +168,53 @@ def score_statistic(pb: Problem, effects, names, params, levels) -> float:
     f0 = f(x0)
     h = pb._scales(f, x0, bounds, f0)
     k = len(x0)
+    # per parameter the direction of its steps: +1 (interior, at the lower bound) or -1 (at the upper)
+    side = np.array([1.0 if x0[i] + 2 * h[i] <= bounds[i][1] else -1.0 for i in range(k)])
+    inner = np.array([x0[i] - h[i] >= bounds[i][0] and x0[i] + h[i] <= bounds[i][1] for i in range(k)])
     pts = []
     for i in range(k):
-        for s in (1, -1):
+        for m in ((1.0, -1.0) if inner[i] else (1.0, 2.0)):
             x = x0.copy()
-            x[i] += s * h[i]
+            x[i] += (m if inner[i] else side[i] * m) * h[i]
             pts.append(x)
     for i in range(k):
         for j in range(i + 1, k):
             x = x0.copy()
-            x[i] += h[i]
-            x[j] += h[j]
+            x[i] += side[i] * h[i]
+            x[j] += side[j] * h[j]
             pts.append(x)
     vals = pb._map(f, pts)
     if not np.all(np.isfinite(vals)):
         return float("nan")
-    g = np.array([(vals[2 * i] - vals[2 * i + 1]) / (2 * h[i]) for i in range(k)])
-    H = np.zeros((k, k))
+    g, H = np.zeros(k), np.zeros((k, k))
+    f1 = np.zeros(k)  # f at one step along each axis, in the direction side[i]
     for i in range(k):
-        H[i, i] = (vals[2 * i] + vals[2 * i + 1] - 2 * f0) / h[i] ** 2
+        a, b = vals[2 * i], vals[2 * i + 1]
+        if inner[i]:  # f(+h), f(-h)
+            g[i] = (a - b) / (2 * h[i])
+            H[i, i] = (a + b - 2 * f0) / h[i] ** 2
+            f1[i] = a if side[i] > 0 else b
+        else:  # f(x + s h), f(x + 2 s h): second-order one-sided differences
+            g[i] = side[i] * (-3 * f0 + 4 * a - b) / (2 * h[i])
+            H[i, i] = (f0 - 2 * a + b) / h[i] ** 2
+            f1[i] = a
     m = 2 * k
     for i in range(k):
         for j in range(i + 1, k):
-            fp = vals[m]
+            # f(x + s_i h_i + s_j h_j) = f0 + g_i s_i h_i + g_j s_j h_j + (H_ii h_i^2 + 2 H_ij s_i s_j h_i h_j
+            # + H_jj h_j^2) / 2: H_ij from the point and the two axis points
+            H[i, j] = H[j, i] = (vals[m] - f1[i] - f1[j] + f0) / (side[i] * side[j] * h[i] * h[j])
             m += 1
-            # f(+i, +j) = f0 + g_i h_i + g_j h_j + (H_ii h_i^2 + 2 H_ij h_i h_j + H_jj h_j^2) / 2
-            fi = (vals[2 * i] - f0)
-            fj = (vals[2 * j] - f0)
-            H[i, j] = H[j, i] = (fp - f0 - fi - fj) / (h[i] * h[j])
-    info = -H
-    try:
-        return float(g @ np.linalg.solve(info, g))
-    except np.linalg.LinAlgError:
-        return float("nan")
+    keep = np.array([inner[i] or g[i] * side[i] > 0 for i in range(k)])  # at a bound: ascent into the range
+    if not keep.any():
+        return 0.0
+    gk, info = g[keep], -H[np.ix_(keep, keep)]
+    w, V = np.linalg.eigh(0.5 * (info + info.T))
+    pos = w > 1e-9 * max(w.max(), 0.0) if w.max() > 0 else np.zeros(len(w), bool)
+    if not pos.any():  # no direction the record sees to first order: 0 where log L is flat there too
+        return 0.0 if np.all(np.abs(gk) * h[keep] < 0.5) else float("nan")
+    proj = V[:, pos].T @ gk
+    return float(np.sum(proj ** 2 / w[pos]))
 
 
 def _merge(a, b):
