@@ -270,7 +270,11 @@ for key in order:
         start["aniso_eps"] = 0.05  # a variable only this build has
     r = simulate_fmu(paths[key], stop_time=20.0, step_size=0.04, output_interval=0.04, start_values=start)
     out[key] = float(np.sum(np.abs(r[r.dtype.names[1]])) + np.sum(np.abs(r[r.dtype.names[-1]])))
-print(json.dumps(out))
+print(json.dumps(out), flush=True)
+# the foreign FMU is plain pythonfmu 0.7.0, whose library corrupts the heap at process exit from some
+# folders (the bug our shim works around for ours, README "The FMUs"): leave without its exit handlers
+import os
+os._exit(0)
 '''
 
 
