@@ -352,16 +352,16 @@ def test_masses_that_make_the_model_singular_are_fmi2error_in_every_fmu(fmu_dir,
     """Values each inside its range whose mass matrix is singular (condition number above 1e12):
     fmi2Error at initialization naming the masses, in the pythonfmu and the native FMU (before:
     NaN outputs with fmi2OK, or fmi2Fatal "Singular matrix")."""
-    from fmpy.fmi1 import FMICallException
+    from fmu_helpers import refused_at_initialization
+    from peterfmu.fmusim import LogCollector
+    log = LogCollector.get()  # a logger alive for the process (fmpy keeps the last one in a global)
     name = "SinglePendulum" if model == "single" else "DoublePendulum"
-    for path in (fmu_dir / f"{name}.fmu", build_native(tmp_path, models=(model,))[0]):
-        messages = []
-        with pytest.raises(FMICallException, match="status 3"):
-            fmpy.simulate_fmu(str(path), stop_time=1.0, start_values=values,
-                              logger=lambda *args: messages.append(args[-1].decode() if isinstance(args[-1], bytes)
-                                                                   else str(args[-1])))
-        text = " ".join(messages)
-        key, value = next(iter(values.items()))
+    key, value = next(iter(values.items()))
+    for k, path in enumerate((fmu_dir / f"{name}.fmu", build_native(tmp_path, models=(model,))[0])):
+        instance = f"singular_{model}_{key}_{k}"
+        s = refused_at_initialization(path, instance, key, value, log)
+        s.freeInstance()
+        text = " ".join(m for i, st, m in log.messages if i == instance and st == 3)
         assert "singular at these values" in text and f"{key} = {value:g}" in text, (path, text)
 
 
