@@ -61,7 +61,7 @@ def test_pulls_of_the_anisotropy_have_unit_width_and_the_sigmas_equal_the_scatte
     """Swing anisotropy eps = 0.02 along 0.3 rad hidden in 1 h at 2 Hz with a ringing start, eight
     seeds: the pulls of eps and alpha (16 together) have mean within +-0.3 and width 0.7-1.3; the
     stated sigma equals the RMS error over the seeds within 30 % (the exact likelihood's
-    observed information; the Whittle fit's sigmas were 10-100 times too large)."""
+    observed information)."""
     values = {"aniso_eps": 0.02, "aniso_alpha": 0.3}
     pulls, est, sig = _pulls(("swing_anisotropy",), values, ["aniso_eps", "aniso_alpha"], range(100, 108))
     assert abs(pulls.mean()) < 0.3

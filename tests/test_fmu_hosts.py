@@ -23,8 +23,8 @@ def test_model_exchange_at_the_hosts_default_tolerance_matches_the_exact_steppin
     """fmpy's CVode with no tolerance given (it takes the FMU's DefaultExperiment tolerance, 1e-9,
     and atol = rtol * the states' nominals, 1e-6 rad / 1e-12 m scaled by each coordinate's
     frequency): ME within 1e-4 of each channel's amplitude of the exact ZOH stepping of CS over 20 s,
-    at the small and the large end of a real pendulum's amplitudes (with nominals of 1 theta was
-    360 % off). The bounce (170 cycles) is the hardest: 1e-5 measured."""
+    at the small and the large end of a real pendulum's amplitudes (nominals of 1 would leave them
+    below the absolute tolerance). The bounce (170 cycles) is the hardest: 1e-5 measured."""
     sv = dict(MISALIGNED, theta_start=amplitude, eta_start=-2 * amplitude, phi_start=5 * amplitude,
               delta_start=1e-3 * amplitude)
     path = str(native_dir / f"{name}.fmu")
@@ -127,7 +127,7 @@ def _description(path):
 def test_a_c_host_gets_fmi2error_for_every_forbidden_call_and_the_instance_keeps_working(fmu_dir, tmp_path):
     """A C host (tests/hosts/fmi2_host.c) on the pythonfmu FMU: an unknown value reference (get and
     set), a set on an output, a fixed parameter set after initialization, Integer and String calls
-    (the pendulum has none), a garbage serialized state three times (the third used to segfault) and a
+    (the pendulum has none), a garbage serialized state three times in a row and a
     pointer that is no FMU state: each fmi2Error (3) with a log line, then 25 steps and a read are
     fmi2OK and the process exits 0."""
     import sysconfig
@@ -215,7 +215,7 @@ def test_a_state_of_another_model_or_with_other_parameters_is_handled_by_the_sta
 def test_native_fmi3_state_keeps_the_restoring_instances_logger(tmp_path):
     """FMI 3.0 native FMU: a state taken from an instance that is then freed, and a serialized
     state, set into another instance, which then logs a rejected step through its own logger (the
-    copied pointer of the freed instance crashed the process)."""
+    copied pointer of the freed instance must never be called)."""
     from fmpy.fmi1 import FMICallException
     path = build_native3(tmp_path, models=("single",))[0]
     a, vr = _instance(path, "a", fmi3=True)
@@ -283,7 +283,8 @@ def test_our_fmus_and_a_foreign_one_run_side_by_side_each_with_its_own_code(fmu_
     anisotropy (eps set to 0.05: other code and variables under the same name), the
     native SinglePendulum, our Controller and a foreign pythonfmu FMU. Each gives the results it
     gives alone (to round-off), the two SinglePendulum builds differ, and nothing fails (the
-    Controller after SinglePendulum used to fail: "No module named 'peterfmu.companions'")."""
+    Controller after SinglePendulum needs its own copy: "No module named 'peterfmu.companions'"
+    otherwise)."""
     from pythonfmu import FmuBuilder
     from peterfmu.build import build_fmus
     script = tmp_path / "Foreign.py"
@@ -314,7 +315,8 @@ def test_a_host_writing_every_start_value_leaves_l_c_following_l0_plus_l1(fmu_di
     """SSP tools and parameter dialogs write every start value. l_c's is 0, which the description
     says means "follows l0 + l1": with every start written and l0 = 0.8 m, the swing arm is
     0.8 + l1 in the pythonfmu, native FMI 2.0 and FMI 3.0 FMUs (y = l_c theta at the start); before,
-    l_c froze at 0.76 and l0 = 0.8 was refused naming l_c. A positive l_c still sets it."""
+    a written start value must not freeze l_c (l0 = 0.8 would then be refused naming l_c). A
+    positive l_c still sets it."""
     from fmpy import read_model_description
     paths = [fmu_dir / "SinglePendulum.fmu", build_native(tmp_path / "n2", models=("single",))[0],
              build_native3(tmp_path / "n3", models=("single",))[0]]
@@ -350,8 +352,8 @@ def test_the_native_fmu_refuses_a_fixed_parameter_after_initialization(tmp_path)
                                            ("double", {"a_m": 1e-11})])
 def test_masses_that_make_the_model_singular_are_fmi2error_in_every_fmu(fmu_dir, tmp_path, model, values):
     """Values each inside its range whose mass matrix is singular (condition number above 1e12):
-    fmi2Error at initialization naming the masses, in the pythonfmu and the native FMU (before:
-    NaN outputs with fmi2OK, or fmi2Fatal "Singular matrix")."""
+    fmi2Error at initialization naming the masses, in the pythonfmu and the native FMU (not NaN
+    outputs with fmi2OK, nor fmi2Fatal "Singular matrix")."""
     from fmu_helpers import refused_at_initialization
     from peterfmu.fmusim import LogCollector
     log = LogCollector.get()  # a logger alive for the process (fmpy keeps the last one in a global)
@@ -368,7 +370,7 @@ def test_masses_that_make_the_model_singular_are_fmi2error_in_every_fmu(fmu_dir,
 def test_outputs_read_in_initialization_mode_are_the_start_states_in_every_fmu(fmu_dir, native_dir):
     """FMI: outputs are "calculated" from the start values. Read in initialization mode after
     theta_start = 1e-5 rad and l0 = 0.8 m, y = l_c theta_start with l_c following l0 + l1, in the
-    pythonfmu, native FMI 2.0 and FMI 3.0 FMUs (they read 0 before)."""
+    pythonfmu, native FMI 2.0 and FMI 3.0 FMUs (not zeros)."""
     for path, fmi3 in ((fmu_dir / "SinglePendulum.fmu", False), (native_dir / "SinglePendulum.fmu", False),
                        (native_dir / "fmi3" / "SinglePendulum.fmu", True)):
         f, vr = _instance(path, "i", fmi3=fmi3)

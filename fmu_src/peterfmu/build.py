@@ -44,8 +44,8 @@ from pathlib import Path
 from pythonfmu import Fmi2Slave
 
 # pythonfmu 0.7.0's findClass runs this file in the module's dict, then Py_DECREFs that borrowed dict
-# once per instantiation (the dict was freed while in use: a failed second instantiation, heap
-# corruption at exit); one reference more per run, held for the life of the process, balances it
+# once per instantiation (unbalanced, the dict is freed while in use: a failed second instantiation,
+# heap corruption at exit); one reference more per run, held for the life of the process, balances it
 sys.__dict__.setdefault("_peterfmu_slave_dicts", []).append(globals())
 
 

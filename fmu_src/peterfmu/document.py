@@ -137,7 +137,6 @@ class Toggles:
     """Check boxes that show or hide every curve of each group (step) in every figure."""
 
     groups: list
-    checked: list | None = None
 
 
 @dataclass
@@ -188,10 +187,8 @@ class Document:
             elif isinstance(b, Table):
                 body.append(_html_table(b))
             elif isinstance(b, Toggles):
-                checked = b.checked if b.checked is not None else b.groups
                 boxes = "".join(f'<label><input type="checkbox" class="step-toggle" data-group="{html.escape(g)}"'
-                                f'{" checked" if g in checked else ""}> {html.escape(g)}</label> '
-                                for g in b.groups)
+                                f' checked> {html.escape(g)}</label> ' for g in b.groups)
                 body.append(f'<div class="toggles">Models drawn: {boxes}</div>')
             elif isinstance(b, Figure):
                 if b.title:

@@ -66,7 +66,7 @@ NOMINAL_LENGTH = 1e-12
 def state_nominals(model: str) -> list:
     """Nominal magnitudes of the continuous states [q, q']: NOMINAL_ANGLE or NOMINAL_LENGTH per
     coordinate, times its own frequency sqrt(K_ii / M_ii) [rad/s] for its rate (default values).
-    fmpy's CVode takes atol = rtol * nominal: with nominals of 1 a 1e-5 rad swing was swamped."""
+    fmpy's CVode takes atol = rtol * nominal: with nominals of 1 a 1e-5 rad swing would be swamped."""
     from .model import assemble, coordinates
     lin = assemble(model)
     q = [NOMINAL_LENGTH if c.startswith("delta") else NOMINAL_ANGLE for c in coordinates(model)]

@@ -233,12 +233,16 @@ fmi2Status fmi2Reset(fmi2Component comp)
 fmi2Status fmi2GetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t n, fmi2Real value[])
 {
     Inst *c = comp;
+    int built = c->initialized; /* before initialization the outputs are the start state's: built once */
     for (size_t i = 0; i < n; i++) {
         unsigned r = vr[i];
         if (r < PF_NPARAMS) value[i] = (r == PF_l_c && c->v[r] == 0.0) ? c->v[PF_l0] + c->v[PF_l1] : c->v[r];
         else if (r < VR_OUT) value[i] = c->u[r - VR_IN];
         else if (r < VR_OUT + PF_OUTPUTS) {
-            if (!c->initialized && build(c, 0) != fmi2OK) return fmi2Error; /* the start state's outputs */
+            if (!built) {
+                if (build(c, 0) != fmi2OK) return fmi2Error;
+                built = 1;
+            }
             if (c->dirty) { outputs(c); c->dirty = 0; } /* model exchange: states set since */
             value[i] = c->y[r - VR_OUT];
         }
