@@ -115,6 +115,42 @@ def test_steady_gain_and_fold_leave_the_likelihood_of_a_long_record_unchanged(mo
     assert fast.n_obs == ref.n_obs == 6000 * 6 - 30 * 6 - 1
 
 
+@pytest.mark.parametrize("model", ["single", "double"])
+def test_a_barely_driven_mode_takes_the_steady_gain_at_once_and_stays_exact(model):
+    """Forces of 1e-19 on F_z and tau_z: the bounce and torsion barely driven, their covariance
+    decays as 1/k and never comes within a bound of the Riccati solution (the per-sample records'
+    path, keep=True, never switches). The C loop carries the covariance's excess over that solution
+    as a regression with a Gaussian prior (exact at any sample), takes the steady gain within the
+    first 2 % of 6000 samples (a gap included), and equals the reference's augmented filter to
+    1e-10 relative (their round-off differs by ~4e-11 with or without the steady gain)."""
+    weak = kalman.Noise(force_asd=(3e-10, 3e-10, 1e-19, 1e-13, 1e-13, 1e-19))
+    sys = kalman.discretize(assemble(model, {}), weak, 10.0)
+    y = simulate(sys, 6000, np.random.default_rng(5))
+    y[3000:3004] = np.nan
+    ref = kalman.loglike_reference(y, sys)
+    fast = kalman.loglike(y, sys)
+    assert 0 < fast.steady_at < 120
+    assert kalman.loglike(y, sys, keep=True).steady_at == -1
+    assert fast.value == pytest.approx(ref.value, rel=1e-10)
+    np.testing.assert_allclose(fast.offsets, ref.offsets, rtol=1e-6, atol=1e-12)
+
+
+def test_the_likelihood_of_a_long_steady_record_is_smooth_in_its_parameters():
+    """180 000 samples (2 h at 25 Hz) of the steady gain: log L at sensor levels 1e-7 apart changes
+    by steps whose second differences are below 1e-6 (summed naively, 1.8e5 equal log-determinant
+    terms lost 1e-4 to round-off: an optimizer's forward differences then saw noise), and equals
+    the covariance recursion throughout to 1e-12 relative."""
+    sys0 = kalman.discretize(assemble("single", {}), kalman.Noise(), 25.0)
+    y = simulate(sys0, 180000, np.random.default_rng(2))
+    vals = []
+    for j in range(5):
+        noise = kalman.Noise(sensor_asd=(1e-9 * (1 + 1e-7 * j),) + (1e-9, 1e-9, 1e-8, 1e-8, 1e-8))
+        vals.append(kalman.loglike(y, kalman.discretize(assemble("single", {}), noise, 25.0)).value)
+    assert np.max(np.abs(np.diff(vals, 2))) < 1e-6
+    rec = kalman.loglike(y, kalman.discretize(assemble("single", {}), noise, 25.0), steady=False).value
+    assert vals[-1] == pytest.approx(rec, rel=1e-12)
+
+
 def test_the_offsets_sums_over_a_steady_stretch_longer_than_the_filters_memory_are_exact():
     """A 40 000-sample record at 10 Hz whose steady stretches (one gap) are far longer than the
     closed loop's memory: the C loop sums the offsets' terms only over that memory (the rest is

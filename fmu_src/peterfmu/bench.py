@@ -188,8 +188,10 @@ def likelihood(quick: bool, workdir: Path, progress=print) -> dict:
         syn = synthesize(model, {"theta_start": 1e-5},
                          duration=duration, fs=25.0, seed=5)
         sysd = kalman.discretize(assemble(model), kalman.Noise(), 25.0)
+        weak = kalman.discretize(assemble(model), kalman.Noise(force_asd=(3e-10, 3e-10, 1e-19, 1e-13, 1e-13, 1e-19)),
+                                 25.0)  # bounce and torsion barely driven: their covariance decays as 1/k
         row = {}
-        for label, s in (("offsets", sysd), ("no offsets", kalman.without_offsets(sysd))):
+        for label, s in (("offsets", sysd), ("no offsets", kalman.without_offsets(sysd)), ("barely driven", weak)):
             best = np.inf
             for _ in range(3):
                 t0 = time.perf_counter()
@@ -198,8 +200,9 @@ def likelihood(quick: bool, workdir: Path, progress=print) -> dict:
             row[label] = {"seconds": best, "fold_at": r.fold_at, "steady_at": r.steady_at}
         out[model] = {"samples": len(syn.outputs), **row}
         progress(f"  {model}: {len(syn.outputs)} samples x 6 channels, one evaluation {row['offsets']['seconds']:.3f} s "
-                 f"({row['no offsets']['seconds']:.3f} s without offsets), steady gain from sample "
-                 f"{row['offsets']['steady_at']}")
+                 f"({row['no offsets']['seconds']:.3f} s without offsets, {row['barely driven']['seconds']:.3f} s "
+                 f"with the bounce and torsion barely driven), steady gain from sample "
+                 f"{row['offsets']['steady_at']} ({row['barely driven']['steady_at']})")
     return out
 
 

@@ -417,18 +417,44 @@ def riccati(A, Q, C, R, tol: float = 1e-14, max_iter: int = 200):
 
 
 STEADY_TOL = 1e-6
-"""The filter takes the steady-state gain once what is left of the record times
-sum_c |C (P - Pinf) C'|_cc / Finf_cc, a bound on what the switch changes in log L [units], is below
-this (tested against the reference, which never switches)."""
+"""With the per-sample records (``keep=True``) the filter takes the steady-state gain once what is
+left of the record times sum_c |C (P - Pinf) C'|_cc / Finf_cc, a bound on what the switch changes in
+log L [units], is below this (tested against the reference, which never switches). Without them the
+switch is exact at any sample (the covariance's excess over Pinf is integrated out as a Gaussian
+regression: ``native/kalman.c``) and is taken early."""
 FOLD_PIVOT = 1e-4
 """The start is folded into the state once the smallest pivot of its equilibrated Cholesky factor
 exceeds this (a condition number below ~1e8)."""
 
 
+def constant_channels(sys: Discrete) -> np.ndarray:
+    """Which channels (p,) carry a constant that is one of beta's components: an offset (a column of
+    D) or a diffuse state that stays constant and is read by that channel alone (a drift's start).
+    log L is invariant to adding any constant to them."""
+    p = sys.C.shape[0]
+    out = np.zeros(p, bool)
+    for col in range(sys.d1, sys.D.shape[1]):
+        out |= sys.D[:, col] == 1.0
+    n = sys.A.shape[0]
+    for col in range(sys.d1):
+        i = int(np.argmax(np.abs(sys.X0[:, col])))
+        unit = np.zeros(n)
+        unit[i] = 1.0
+        if not (np.array_equal(sys.X0[:, col], unit) and np.array_equal(sys.A[i], unit)
+                and np.array_equal(sys.A[:, i], unit)):
+            continue
+        seen = np.flatnonzero(sys.C[:, i])
+        if len(seen) == 1 and sys.C[seen[0], i] == 1.0:
+            out[seen[0]] = True
+    return out
+
+
 def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik:
     """log L of ``y`` (N, p; NaN: missing) under ``sys``, by the C loop (``native/kalman.c``): the
     augmented filter until the start is determined, then the ordinary one, then the steady-state
-    gain of :func:`riccati`; :func:`loglike_reference` where the library is not available.
+    gain of :func:`riccati` with the covariance's excess over it integrated out exactly;
+    :func:`loglike_reference` where the library is not available. Channels with an offset or a
+    drift are taken about their mean inside (log L does not change; the sums keep their digits).
 
     Parameters
     ----------
@@ -439,7 +465,7 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
         Also return the standardized innovations and per-sample terms (with the offsets at zero:
         see :func:`innovations` for those with the offsets estimated).
     steady : bool
-        Use the steady-state gain once converged (False: the covariance recursion throughout).
+        Use the steady-state gain (False: the covariance recursion throughout).
     """
     from . import fastlik
     f = fastlik.kalman()
@@ -454,11 +480,14 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
     beta = np.zeros(max(d - sys.d1, 1))
     innov = np.empty((N, p)) if keep else None
     terms = np.empty(N) if keep else None
-    lvbuf = np.empty((N, p)) if d > sys.d1 else None  # the steady stretches' innovations (the offsets' sums)
+    lvbuf = np.empty((N, p)) if steady else None  # the steady stretches' innovations (the augmented columns' sums)
+    centred = constant_channels(sys).astype(np.intc)
+    centre = np.zeros(p)
     status = f(N, p, n, d, sys.d1, y.ctypes.data, *(a.ctypes.data for a in arrs),
                None if pinf is None else pinf.ctypes.data, STEADY_TOL, FOLD_PIVOT, out.ctypes.data,
                beta.ctypes.data, None if innov is None else innov.ctypes.data,
-               None if terms is None else terms.ctypes.data, None if lvbuf is None else lvbuf.ctypes.data)
+               None if terms is None else terms.ctypes.data, None if lvbuf is None else lvbuf.ctypes.data,
+               centred.ctypes.data, centre.ctypes.data)
     if status == N + 1:
         raise np.linalg.LinAlgError("the record does not determine the start: some direction of the initial "
                                     "state or an offset is never seen")
@@ -467,12 +496,16 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
     if status == -2:
         raise np.linalg.LinAlgError("the steady-state filter has a unit pole: the offsets cannot be told from a "
                                     "mode of the model")
+    if status == -3:
+        raise np.linalg.LinAlgError("the steady filter's covariance excess lost its positive definiteness to "
+                                    "round-off")
     if status < 0:
         raise np.linalg.LinAlgError(f"the filter cannot run on this model ({p} channels, {d} diffuse "
                                     "components: at most 64 and 256)")
     m = int(out[2])
     return LogLik(-0.5 * ((m - d) * math.log(2 * math.pi) + out[0] + out[1]), m, d, float(out[1]), float(out[0]),
-                  innov, terms, int(out[3]), int(out[4]), beta[:d - sys.d1].copy(), int(out[5]))
+                  innov, terms, int(out[3]), int(out[4]),
+                  beta[:d - sys.d1] + sys.D[:, sys.d1:].T @ centre, int(out[5]))
 
 
 def without_offsets(sys: Discrete) -> Discrete:

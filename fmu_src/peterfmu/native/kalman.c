@@ -10,17 +10,27 @@
  *      beta, and sums S = sum E' F^-1 E, s = sum E' F^-1 v (E = C Am + D);
  *   2. the start folded in, once its block of S is well conditioned: its posterior given the
  *      offsets (a Schur complement) goes into the state, the offsets stay augmented;
- *   3. steady state, once P is close to the Riccati solution Pinf (tol bounds the change in log L):
- *      constant gain, no covariance
- *      update; the offsets' sums over a stretch of it in closed form at its end (flush_offsets,
- *      from the stretch's standardized innovations kept in lvbuf, N x p). A sample with a missing
- *      channel returns to phase 2 from Pinf.
+ *   3. steady state: constant gain from the Riccati solution Pinf, no covariance update. Exact
+ *      from any sample k: P_k = Pinf + Ex with Ex >= 0, and since Pinf is the Riccati map's fixed
+ *      point, the filter from P_k is the steady one with its predicted state offset by a Gaussian
+ *      x ~ N(0, Ex): x = Ev w (Ex = Ev Ev'), w ~ N(0, I) carried as n more augmented columns of
+ *      beta with a unit-precision prior (slots [d1, d1 + n) inside) and integrated out, like a
+ *      fold with that prior, where the stretch ends. A barely driven mode, whose P decays as 1/k
+ *      and never comes close to Pinf, so costs no covariance recursion. The switch waits only
+ *      until the excess is worth little in log L (EXCESS_WORTH) and the next RUN_MIN samples are
+ *      complete. The augmented columns' sums over a stretch come in closed form at its end
+ *      (flush_offsets, from the stretch's standardized innovations kept in lvbuf, N x p). A
+ *      sample with a missing channel returns to phase 2. With the per-sample records (innov,
+ *      terms) the switch is instead taken once the steady gain changes log L by less than tol,
+ *      without the excess (their innovations are then the filter's own).
  * At the end the offsets are folded in the same way. All matrices row-major. A NaN in y is a
  * missing sample of that channel: no update from it.
  *
+ * centred (p, may be NULL): channels taken about their mean, returned in centre (p; 0 elsewhere).
  * Returns 0, or k + 1 when the innovation covariance of sample k is not positive definite, or
  * N + 1 when the record does not determine beta, or -1 on bad sizes or no memory, or -2 when the
- * steady closed loop has a unit pole (I - Phi singular) or lvbuf is missing.
+ * steady closed loop has a unit pole (I - Phi singular) or lvbuf is missing, or -3 when the excess
+ * cannot be integrated out (its block of S plus the prior's I not positive definite: round-off only).
  * out: [log det (sum log det F_k + log det S), quadratic (sum v' F^-1 v - s' S^-1 s), finite
  * samples, sample of the fold (-1: none), sample of the steady state (-1: none), samples after which the
  * steady filter forgets a stretch's start (-1: not reached or not needed)]; beta_out: the
@@ -49,6 +59,14 @@ static int chol(double *a, int m)
         }
     }
     return 1;
+}
+
+/* s += x with Kahan's compensation c: a day's 2e6 terms of one sign would otherwise lose ~1e-3 */
+static inline void kadd(double *s, double *c, double x)
+{
+    double y = x - *c, t = *s + y;
+    *c = (t - *s) - y;
+    *s = t;
 }
 
 /* solve L x = b in place (b of length m, stride 1) */
@@ -86,6 +104,46 @@ static void mm(const double *a, const double *b, double *c, int r, int m, int q)
     }
 }
 
+
+/* eigen-decomposition of the symmetric m x m matrix a (destroyed) by cyclic Jacobi rotations:
+ * a = V diag(w) V', V's columns orthonormal (row-major, column j the j-th eigenvector) */
+static void jacobi_eig(double *a, int m, double *w, double *V)
+{
+    for (int i = 0; i < m * m; i++) V[i] = 0.0;
+    for (int i = 0; i < m; i++) V[i * m + i] = 1.0;
+    for (int sweep = 0; sweep < 60; sweep++) {
+        double off = 0.0, diag = 0.0;
+        for (int i = 0; i < m; i++) {
+            diag += a[i * m + i] * a[i * m + i];
+            for (int j = i + 1; j < m; j++) off += a[i * m + j] * a[i * m + j];
+        }
+        if (!(off > 1e-34 * diag)) break;
+        for (int p = 0; p < m; p++)
+            for (int q = p + 1; q < m; q++) {
+                double apq = a[p * m + q];
+                if (apq == 0.0) continue;
+                double theta = (a[q * m + q] - a[p * m + p]) / (2.0 * apq);
+                double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
+                double c = 1.0 / sqrt(t * t + 1.0), sn = t * c;
+                for (int k = 0; k < m; k++) {  /* columns p, q */
+                    double akp = a[k * m + p], akq = a[k * m + q];
+                    a[k * m + p] = c * akp - sn * akq;
+                    a[k * m + q] = sn * akp + c * akq;
+                }
+                for (int k = 0; k < m; k++) {  /* rows p, q */
+                    double apk = a[p * m + k], aqk = a[q * m + k];
+                    a[p * m + k] = c * apk - sn * aqk;
+                    a[q * m + k] = sn * apk + c * aqk;
+                }
+                for (int k = 0; k < m; k++) {
+                    double vkp = V[k * m + p], vkq = V[k * m + q];
+                    V[k * m + p] = c * vkp - sn * vkq;
+                    V[k * m + q] = sn * vkp + c * vkq;
+                }
+            }
+    }
+    for (int i = 0; i < m; i++) w[i] = a[i * m + i];
+}
 
 /* fold the diffuse columns [lo, mid) in, given the columns [mid, hi) (their posterior for fixed
  * others, a Schur complement of S): returns 0 if that block of S is not well conditioned (smallest
@@ -241,12 +299,12 @@ static int gsolve(double *M, double *B, int n, int c)
  *   S   += ns lE*' lE* + lE*' H S1 Delta + (.)' + Delta' S2 Delta,
  *   Am  <- Am* + Phi^ns Delta,
  * S1 = sum_{j<ns} Phi^j, S2 = sum_{j<ns} Phi'^j H'H Phi^j by binary doubling (log2 ns products).
- * The columns are [lo, d) of Am (n x d), S (d x d), s (d). work: 11 n^2 + 2 n c + n p + 2 n doubles. */
-static void flush_offsets(int n, int p, int d, int lo, long k0, long ns, long J, const double *lvbuf,
+ * The columns are [lo, d) of Am (n x d), S (d x d), s (d); Am*, lE* hold the columns [base, d). work: 11 n^2 + 2 n c + n p + 2 n doubles. */
+static void flush_offsets(int n, int p, int d, int base, int lo, long k0, long ns, long J, const double *lvbuf,
                           const double *sumlv, const double *H, const double *Phi, const double *Amstar,
                           const double *lEstar, double *Am, double *S, double *s, double *work)
 {
-    int c = d - lo;
+    int c = d - lo, cb = d - base, o = lo - base;  /* Am*, lE*: the columns [base, d) */
     if (ns <= 0 || c <= 0) return;
     double *r = work, *r2 = r + n, *Pk = r2 + n, *A1 = Pk + n * n, *A2 = A1 + n * n, *Poff = A2 + n * n;
     double *R1 = Poff + n * n, *R2 = R1 + n * n, *T1 = R2 + n * n, *T2 = T1 + n * n, *Delta = T2 + n * n;
@@ -256,7 +314,7 @@ static void flush_offsets(int n, int p, int d, int lo, long k0, long ns, long J,
         for (int m = 0; m < n; m++) PhiT[i * n + m] = Phi[m * n + i];
     }
     for (int i = 0; i < n; i++)
-        for (int j = 0; j < c; j++) Delta[i * c + j] = Am[(size_t)i * d + lo + j] - Amstar[i * c + j];
+        for (int j = 0; j < c; j++) Delta[i * c + j] = Am[(size_t)i * d + lo + j] - Amstar[i * cb + o + j];
     /* z = sum_j Phi'^j H' lv_{k0+j}: r = H' lv_j + Phi' r from the last sample back; beyond J
      * samples |Phi^j| < 1e-20 (decay_length), so only the first J are stored and summed */
     memset(r, 0, sizeof(double) * n);
@@ -273,7 +331,7 @@ static void flush_offsets(int n, int p, int d, int lo, long k0, long ns, long J,
     }
     for (int i = 0; i < c; i++) {
         double t = 0.0;
-        for (int q = 0; q < p; q++) t += lEstar[q * c + i] * sumlv[q];
+        for (int q = 0; q < p; q++) t += lEstar[q * cb + o + i] * sumlv[q];
         for (int m = 0; m < n; m++) t += Delta[m * c + i] * r[m];
         s[lo + i] += t;
     }
@@ -322,12 +380,12 @@ static void flush_offsets(int n, int p, int d, int lo, long k0, long ns, long J,
     for (int i = 0; i < c; i++)
         for (int j = 0; j < c; j++) {
             double t = 0.0, u = 0.0, w = 0.0, v = 0.0;
-            for (int q = 0; q < p; q++) t += lEstar[q * c + i] * lEstar[q * c + j];
+            for (int q = 0; q < p; q++) t += lEstar[q * cb + o + i] * lEstar[q * cb + o + j];
             for (int q = 0; q < p; q++) {        /* (H X)_qj and (H X)_qi */
                 double hx_j = 0.0, hx_i = 0.0;
                 for (int m = 0; m < n; m++) { hx_j += H[q * n + m] * X[m * c + j]; hx_i += H[q * n + m] * X[m * c + i]; }
-                u += lEstar[q * c + i] * hx_j;
-                w += lEstar[q * c + j] * hx_i;
+                u += lEstar[q * cb + o + i] * hx_j;
+                w += lEstar[q * cb + o + j] * hx_i;
             }
             for (int m = 0; m < n; m++) {
                 double t2 = 0.0;
@@ -339,7 +397,7 @@ static void flush_offsets(int n, int p, int d, int lo, long k0, long ns, long J,
     /* Am <- Am* + Phi^ns Delta */
     mm(Poff, Delta, X, n, n, c);
     for (int i = 0; i < n; i++)
-        for (int j = 0; j < c; j++) Am[(size_t)i * d + lo + j] = Amstar[i * c + j] + X[i * c + j];
+        for (int j = 0; j < c; j++) Am[(size_t)i * d + lo + j] = Amstar[i * cb + o + j] + X[i * c + j];
 }
 
 /* samples J (a power of 2) after which |Phi^J| (largest entry) is below 1e-20: the closed loop has
@@ -405,32 +463,76 @@ static int offset_constants(int n, int p, int d, int lo, const double *A, const 
     return 1;
 }
 
+/* The excess over Pinf is taken into the steady phase once what it is worth in log L (the gap
+ * below) is below EXCESS_WORTH: exact at any sample, but a larger excess is a regression whose sums
+ * cancel a larger part of the innovations' (round-off ~ 1e-16 sqrt(N) times the part cancelled).
+ * With a barely driven mode, whose excess decays as 1/k, that is after about N / EXCESS_WORTH
+ * samples. RUN_MIN: complete samples ahead for a stretch (its closed-form sums cost ~ log2 of it). */
+#define EXCESS_WORTH 1e3
+#define RUN_MIN 64
+
+/* the first of the next `need` samples (from k) that misses a channel, or k + need if none */
+static long complete_run(const double *y, int N, int p, long k, long need)
+{
+    long end = k + need < N ? k + need : N;
+    for (long j = k; j < end; j++)
+        for (int c = 0; c < p; c++)
+            if (!isfinite(y[(size_t)j * p + c])) return j;
+    return end;
+}
+
 int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double *A, const double *Q,
               const double *C, const double *R, const double *X0, const double *D, const double *P0,
               const double *Pinf, double tol, double minpiv, double *out, double *beta_out, double *innov,
-              double *terms, double *lvbuf)
+              double *terms, double *lvbuf, const int *centred, double *centre)
 {
-    if (p > 64 || d > 256 || d1 > d || n <= 0) return -1;
-    size_t sz = (size_t)n * (4 + 2 * d + 3 * n + 3 * p) + (size_t)p * (n + 2 * d + 2 * p + 4)
-                + (size_t)d * (2 * d + 4) + (size_t)(d + n + 2) * d + 64 + 4 * (size_t)d
-                + (size_t)p * n + (size_t)n * n + (size_t)n * d + (size_t)p * d
-                + 12 * (size_t)n * n + 2 * (size_t)n * d + (size_t)n * p + 2 * (size_t)n + (size_t)p;
+    if (p > 64 || d + n > 256 || d1 > d || n <= 0) return -1;
+    /* beta inside: [start (d1) | n slots for the excess w | offsets]: the columns [d1, d1 + n) carry
+     * the state's excess over the steady covariance while a steady stretch runs (see the header) */
+    int dd = d + n, base = d1, wend = d1 + n;
+    int excess = Pinf && !innov && !terms;   /* the per-sample records want the filter's own innovations */
+    size_t sz = (size_t)n * (4 + 2 * dd + 3 * n + 3 * p) + (size_t)p * (n + 2 * dd + 2 * p + 4)
+                + (size_t)dd * (2 * dd + 4) + (size_t)(dd + n + 2) * dd + 64 + 4 * (size_t)dd
+                + (size_t)p * n + (size_t)n * n + (size_t)n * dd + (size_t)p * dd
+                + 12 * (size_t)n * n + 2 * (size_t)n * dd + (size_t)n * p + 2 * (size_t)n + (size_t)p
+                + 2 * (size_t)n * dd + (size_t)p * dd + 3 * (size_t)n * n + 2 * (size_t)n;
     double *mem = calloc(sz, sizeof(double));
     if (!mem) return -1;
-    double *a = mem, *a2 = a + n, *Am = a2 + n, *Am2 = Am + (size_t)n * d, *P = Am2 + (size_t)n * d;
+    double *a = mem, *a2 = a + n, *Am = a2 + n, *Am2 = Am + (size_t)n * dd, *P = Am2 + (size_t)n * dd;
     double *T = P + (size_t)n * n, *G = T + (size_t)n * n, *AG = G + (size_t)n * p;
-    double *Ck = AG + (size_t)n * p, *lE = Ck + (size_t)p * n, *lEf = lE + (size_t)p * d, *F = lEf + (size_t)p * d;
+    double *Ck = AG + (size_t)n * p, *lE = Ck + (size_t)p * n, *lEf = lE + (size_t)p * dd, *F = lEf + (size_t)p * dd;
     double *Linf = F + (size_t)p * p, *lv = Linf + (size_t)p * p, *Rk = lv + p, *sumlv = Rk + p, *sdinf = sumlv + p;
-    double *S = sdinf + p, *s = S + (size_t)d * d, *Ssum = s + d, *work = Ssum + (size_t)d * d + 4 * d;
-    double *Hc = work + (size_t)(d + n + 2) * d + 64, *Phi = Hc + (size_t)p * n, *Amstar = Phi + (size_t)n * n;
-    double *lEstar = Amstar + (size_t)n * d, *work2 = lEstar + (size_t)p * d;
+    double *S = sdinf + p, *s = S + (size_t)dd * dd, *Ssum = s + dd, *work = Ssum + (size_t)dd * dd + 4 * dd;
+    double *Hc = work + (size_t)(dd + n + 2) * dd + 64, *Phi = Hc + (size_t)p * n, *Amstar = Phi + (size_t)n * n;
+    double *lEstar = Amstar + (size_t)n * dd, *work2 = lEstar + (size_t)p * dd;
+    double *X0i = work2 + 12 * (size_t)n * n + 2 * (size_t)n * dd + (size_t)n * p + 2 * (size_t)n + (size_t)p;
+    double *Di = X0i + (size_t)n * dd, *Ex = Di + (size_t)p * dd, *Ev = Ex + (size_t)n * n, *ew = Ev + (size_t)n * n;
+    double *sdx = ew + n;
     int obs[64];
 
-    memcpy(Am, X0, sizeof(double) * n * d);
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < d; j++) X0i[(size_t)i * dd + (j < d1 ? j : j + n)] = X0[(size_t)i * d + j];
+    for (int r = 0; r < p; r++)
+        for (int j = 0; j < d; j++) Di[(size_t)r * dd + (j < d1 ? j : j + n)] = D[(size_t)r * d + j];
+    X0 = X0i;
+    D = Di;
+    /* the channels whose constant is one of beta's (an offset, a drift's start) are taken about
+     * their mean: log L is unchanged (it is invariant to y + X b), and the innovations with beta at
+     * zero stay near the noise instead of carrying the offset, whose regression would cancel digits
+     * of their sum (an offset of 100 noise sigmas: 1e-5 of log L lost) */
+    for (int j = 0; j < p; j++) {
+        double t = 0.0;
+        long cnt = 0;
+        if (centred && centred[j])
+            for (long k = 0; k < N; k++)
+                if (isfinite(y[(size_t)k * p + j])) { t += y[(size_t)k * p + j]; cnt++; }
+        centre[j] = cnt ? t / (double)cnt : 0.0;
+    }
+    memcpy(Am, X0, sizeof(double) * n * dd);
     memcpy(P, P0, sizeof(double) * n * n);
-    double logdet = 0.0, quad = 0.0, ldinf = 0.0;
-    long n_obs = 0, k_fold = -1, k_steady = -1, k0 = 0, nseg = 0, Jdecay = LONG_MAX;
-    int lo = 0;            /* first diffuse column still augmented */
+    double logdet = 0.0, quad = 0.0, ldinf = 0.0, clog = 0.0, cquad = 0.0;
+    long n_inf = 0, n_obs = 0, k_fold = -1, k_steady = -1, k0 = 0, nseg = 0, Jdecay = LONG_MAX;
+    int lo = d1 > 0 ? 0 : wend;  /* first column of beta still augmented (the slots [lo, wend): the excess in use) */
     int steady = 0, have_inf = 0, have_off = 0, have_finf = 0, status = 0;
     double finf[64];
 
@@ -439,11 +541,11 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
         int m = 0;
         for (int j = 0; j < p; j++)
             if (isfinite(yk[j])) obs[m++] = j;
-        int c = d - lo;    /* augmented columns */
+        int c = dd - lo;   /* augmented columns */
         if (steady && m == p) {
             /* phase 3: v = y - C a, lv = Linf^-1 v, a = A a + AG lv */
             for (int j = 0; j < p; j++) {
-                double t = yk[j];
+                double t = yk[j] - centre[j];
                 const double *cj = C + (size_t)j * n;
                 for (int i = 0; i < n; i++) t -= cj[i] * a[i];
                 lv[j] = t;
@@ -452,11 +554,11 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             fsub(Linf, p, lv);
             double q = 0.0;
             for (int j = 0; j < p; j++) q += lv[j] * lv[j];
-            quad += q;
-            logdet += ldinf;
+            kadd(&quad, &cquad, q);
+            n_inf++;             /* (log det Finf added once, n_inf times, at the end) */
             n_obs += p;
             if (terms) terms[k] = -0.5 * (ldinf + q);
-            if (c > 0) {  /* the offsets' sums at the stretch's end (flush_offsets) */
+            if (c > 0) {  /* the augmented columns' sums at the stretch's end (flush_offsets) */
                 for (int j = 0; j < p; j++) sumlv[j] += lv[j];
                 if (nseg < Jdecay) memcpy(lvbuf + (size_t)k * p, lv, sizeof(double) * p);
                 nseg++;
@@ -471,12 +573,19 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             memcpy(a, a2, sizeof(double) * n);
             continue;
         }
-        if (steady) {  /* a missing channel: the stretch's offset sums, back to the covariance recursion */
-            flush_offsets(n, p, d, lo, k0, nseg, Jdecay, lvbuf, sumlv, Hc, Phi, Amstar, lEstar, Am, S, s, work2);
+        if (steady) {  /* a missing channel: the stretch's sums, the excess folded in, the covariance recursion */
+            flush_offsets(n, p, dd, base, lo, k0, nseg, Jdecay, lvbuf, sumlv, Hc, Phi, Amstar, lEstar, Am, S, s,
+                          work2);
             memset(sumlv, 0, sizeof(double) * p);
             nseg = 0;
             steady = 0;
             memcpy(P, Pinf, sizeof(double) * n * n);
+            if (lo < wend) {  /* the excess w ~ N(0, I): its block of S gains the prior's precision */
+                for (int i = lo; i < wend; i++) S[(size_t)i * dd + i] += 1.0;
+                if (!fold(n, dd, lo, wend, dd, S, s, a, Am, P, &logdet, &quad, 0.0, work, NULL)) { status = -3; break; }
+                lo = wend;
+                c = dd - lo;
+            }
         }
         if (innov)
             for (int j = 0; j < p; j++) innov[(size_t)k * p + j] = NAN;
@@ -501,7 +610,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                     F[r * m + q] = F[q * m + r] = t;
                 }
             for (int r = 0; r < m; r++) {
-                double t = yk[obs[r]];
+                double t = yk[obs[r]] - centre[obs[r]];
                 const double *cr = Ck + (size_t)r * n;
                 for (int i = 0; i < n; i++) t -= cr[i] * a[i];
                 lv[r] = t;
@@ -514,8 +623,8 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             for (int r = 0; r < m; r++) ld += 2.0 * log(F[r * m + r]);
             fsub(F, m, lv);
             for (int r = 0; r < m; r++) q += lv[r] * lv[r];
-            logdet += ld;
-            quad += q;
+            kadd(&logdet, &clog, ld);
+            kadd(&quad, &cquad, q);
             n_obs += m;
             if (terms) terms[k] = (lo == 0 && d1 > 0) ? NAN : -0.5 * (ld + q);
             /* G <- G L^-T (rows solved against L): Kf v = G lv, P_f = P - G G' */
@@ -529,8 +638,8 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                 /* lE = L^-1 (Ck Am + D) over the augmented columns; S, s summed; Am -= G lE */
                 for (int r = 0; r < m; r++)
                     for (int j = 0; j < c; j++) {
-                        double t = D[(size_t)obs[r] * d + lo + j];
-                        for (int i = 0; i < n; i++) t += Ck[(size_t)r * n + i] * Am[(size_t)i * d + lo + j];
+                        double t = D[(size_t)obs[r] * dd + lo + j];
+                        for (int i = 0; i < n; i++) t += Ck[(size_t)r * n + i] * Am[(size_t)i * dd + lo + j];
                         lE[(size_t)r * c + j] = t;
                     }
                 for (int j = 0; j < c; j++) {
@@ -539,12 +648,12 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                     fsub(F, m, col);
                     for (int r = 0; r < m; r++) lE[(size_t)r * c + j] = col[r];
                 }
-                accumulate(d, lo, m, c, lE, lv, S, s);
+                accumulate(dd, lo, m, c, lE, lv, S, s);
                 for (int i = 0; i < n; i++)
                     for (int j = 0; j < c; j++) {
                         double t = 0.0;
                         for (int r = 0; r < m; r++) t += G[(size_t)i * m + r] * lE[(size_t)r * c + j];
-                        Am[(size_t)i * d + lo + j] -= t;
+                        Am[(size_t)i * dd + lo + j] -= t;
                     }
             }
             for (int i = 0; i < n; i++)
@@ -562,11 +671,11 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             for (int i = 0; i < n; i++)
                 for (int j = 0; j < c; j++) {
                     double t = 0.0;
-                    for (int l = 0; l < n; l++) t += A[(size_t)i * n + l] * Am[(size_t)l * d + lo + j];
-                    Am2[(size_t)i * d + lo + j] = t;
+                    for (int l = 0; l < n; l++) t += A[(size_t)i * n + l] * Am[(size_t)l * dd + lo + j];
+                    Am2[(size_t)i * dd + lo + j] = t;
                 }
             for (int i = 0; i < n; i++)
-                memcpy(Am + (size_t)i * d + lo, Am2 + (size_t)i * d + lo, sizeof(double) * c);
+                memcpy(Am + (size_t)i * dd + lo, Am2 + (size_t)i * dd + lo, sizeof(double) * c);
         }
         mm(A, P, T, n, n, n);
         for (int i = 0; i < n; i++)
@@ -577,16 +686,14 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                 P[i * n + j] = P[j * n + i] = t + 0.5 * (Q[i * n + j] + Q[j * n + i]);
             }
         if (lo == 0 && d1 > 0 && m > 0 && n_obs >= d && (k % 8 == 0)) {
-            if (fold(n, d, 0, d1, d, S, s, a, Am, P, &logdet, &quad, minpiv, work, NULL)) {
-                lo = d1;
+            if (fold(n, dd, 0, d1, dd, S, s, a, Am, P, &logdet, &quad, minpiv, work, NULL)) {
+                lo = wend;
                 k_fold = k;
             }
         }
         if ((lo > 0 || d1 == 0) && Pinf && m == p && (k % 4 == 0)) {
-            /* close enough when what is left of the record, (N - k) sum_c |C (P - Pinf) C'|_cc / Finf_cc,
-             * is below tol: a bound on what the steady gain changes in log L. (An elementwise test on P
-             * waits for directions the noise barely drives, whose P decays as 1/k, to reach their tiny
-             * steady value: never, in a record whose forcing is weak.) */
+            /* what is left of the record times sum_c |C (P - Pinf) C'|_cc / Finf_cc: about what the
+             * covariance's excess over Pinf is still worth in log L */
             if (!have_finf) {
                 for (int r = 0; r < p; r++) {
                     double t = R[r];
@@ -607,14 +714,60 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                 }
                 gap += fabs(t) / finf[r];
             }
-            int close = gap * (double)(N - k) <= tol;
+            gap *= (double)(N - k);
+            int close = 0, r_ex = 0;
+            if (excess && gap <= EXCESS_WORTH
+                && complete_run(y, N, p, k + 1, RUN_MIN) == (k + 1 + RUN_MIN < N ? k + 1 + RUN_MIN : N) && k + 1 < N) {
+                /* exact at any sample: P = Pinf + Ex, and the filter from P is the steady one with the
+                 * predicted state offset by x ~ N(0, Ex) (Pinf is the Riccati map's fixed point),
+                 * x = Ev w, w ~ N(0, I) carried in the slots. Ex >= 0 (the Riccati map is monotone and
+                 * the diffuse start is above Pinf): its non-positive eigenvalues are round-off. It is
+                 * equilibrated by P's diagonal. */
+                for (int i = 0; i < n; i++) sdx[i] = P[(size_t)i * n + i] > 0.0 ? sqrt(P[(size_t)i * n + i]) : 1.0;
+                for (int i = 0; i < n; i++)
+                    for (int j = 0; j < n; j++)
+                        Ex[(size_t)i * n + j] = (0.5 * (P[(size_t)i * n + j] + P[(size_t)j * n + i])
+                                                 - 0.5 * (Pinf[(size_t)i * n + j] + Pinf[(size_t)j * n + i]))
+                                                / (sdx[i] * sdx[j]);
+                jacobi_eig(Ex, n, ew, Ev);
+                double big = 0.0;
+                for (int i = 0; i < n; i++) big = fmax(big, fabs(ew[i]));
+                int bad = 0;
+                for (int i = 0; i < n; i++) {
+                    if (ew[i] < -1e-8 * (big > 1.0 ? big : 1.0)) bad = 1;
+                    if (ew[i] > 0.0) r_ex++;
+                }
+                if (bad) {
+                    excess = 0;  /* (never seen: the bound tol on log L's change decides from here on) */
+                } else {
+                    close = 1;
+                    for (int i = wend - r_ex; i < wend; i++) {  /* fresh columns: no sums yet */
+                        s[i] = 0.0;
+                        for (int j = 0; j < dd; j++) S[(size_t)i * dd + j] = S[(size_t)j * dd + i] = 0.0;
+                    }
+                    int col = wend - r_ex;
+                    for (int e = 0; e < n; e++) {
+                        if (!(ew[e] > 0.0)) continue;
+                        double sq = sqrt(ew[e]);
+                        for (int i = 0; i < n; i++) Am[(size_t)i * dd + col] = sdx[i] * Ev[(size_t)i * n + e] * sq;
+                        col++;
+                    }
+                    lo = wend - r_ex;
+                }
+            } else if (!excess) {
+                /* the steady gain alone, once what it changes in log L is below tol. (An elementwise
+                 * test on P waits for directions the noise barely drives, whose P decays as 1/k, to
+                 * reach their tiny steady value: never, in a record whose forcing is weak.) */
+                close = gap <= tol;
+            }
             if (close) {
                 if (!have_inf) {
                     if (!steady_gain(n, p, A, C, R, Pinf, G, Linf, AG, &ldinf, sdinf)) { status = k + 1; break; }
                     have_inf = 1;
                 }
-                if (d - lo > 0 && !have_off) {
-                    if (!lvbuf || !offset_constants(n, p, d, lo, A, C, D, Linf, AG, Hc, Phi, Amstar, lEstar, work2)) {
+                if (dd - lo > 0 && !have_off) {
+                    if (!lvbuf || !offset_constants(n, p, dd, base, A, C, D, Linf, AG, Hc, Phi, Amstar, lEstar,
+                                                    work2)) {
                         status = -2;
                         break;
                     }
@@ -630,21 +783,26 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
         }
     }
     if (!status) {
-        int c = d - lo;
-        if (steady) flush_offsets(n, p, d, lo, k0, nseg, Jdecay, lvbuf, sumlv, Hc, Phi, Amstar, lEstar, Am, S, s,
-                                  work2);
-        (void)c;
-        if (lo == 0 && d1 > 0 && d1 < d) {  /* the start never folded in alone: now, then the offsets */
-            if (!fold(n, d, 0, d1, d, S, s, a, Am, P, &logdet, &quad, 0.0, work, NULL)) status = N + 1;
-            else { lo = d1; k_fold = N; }
+        if (steady) {
+            flush_offsets(n, p, dd, base, lo, k0, nseg, Jdecay, lvbuf, sumlv, Hc, Phi, Amstar, lEstar, Am, S, s,
+                          work2);
+            memcpy(P, Pinf, sizeof(double) * n * n);
         }
-        if (!status && lo < d) {
-            /* (beta_out holds the offsets only: the columns from d1 on) */
-            double *bo = (beta_out && lo >= d1) ? beta_out + (lo - d1) : NULL;
-            if (!fold(n, d, lo, d, d, S, s, a, Am, P, &logdet, &quad, 0.0, work, bo)) status = N + 1;
+        if (lo >= base && lo < wend) {  /* the excess, with its prior */
+            for (int i = lo; i < wend; i++) S[(size_t)i * dd + i] += 1.0;
+            if (!fold(n, dd, lo, wend, dd, S, s, a, Am, P, &logdet, &quad, 0.0, work, NULL)) status = -3;
+            lo = wend;
+        }
+        if (!status && lo == 0 && d1 > 0) {  /* the start never folded in alone: now, then the offsets */
+            if (!fold(n, dd, 0, d1, dd, S, s, a, Am, P, &logdet, &quad, 0.0, work, NULL)) status = N + 1;
+            else { lo = wend; k_fold = N; }
+        }
+        if (!status && lo < dd) {
+            /* (beta_out holds the offsets only: the columns from wend on) */
+            if (!fold(n, dd, lo, dd, dd, S, s, a, Am, P, &logdet, &quad, 0.0, work, beta_out)) status = N + 1;
         }
     }
-    out[0] = logdet;
+    out[0] = logdet + (double)n_inf * ldinf;
     out[1] = quad;
     out[2] = (double)n_obs;
     out[3] = (double)k_fold;
