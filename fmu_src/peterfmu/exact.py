@@ -472,8 +472,12 @@ class Problem:
             params, levels, ll, ok2 = self._stage(effects, names, params, levels, free_levels, maxiter)
             ok = ok and ok2
         _, c = self.profile(effects, params, levels)
-        levels = {k: v * math.sqrt(c) for k, v in levels.items()}
-        ll = self.evaluate(effects, params, levels).value  # (the levels as returned give this log L)
+        try:
+            scaled = {k: v * math.sqrt(c) for k, v in levels.items()}
+            ll = self.evaluate(effects, params, scaled).value  # (the levels as returned give this log L)
+            levels = scaled
+        except INVALID:  # (round-off at the edge of validity: a level driven to its bound; seen once)
+            ll = self.evaluate(effects, params, levels).value
         return ExactFit(effects, params, tuple(names), levels, float(ll), len(names) + len(free_levels),
                         self.evaluations - n0, ok)
 
@@ -672,9 +676,14 @@ class Problem:
               for x, s, (lo, hi) in zip(x0, scale, bounds)]
         h = 1e-3
         best = {"u": np.zeros(len(x0)), "f": f0}
+        lo_b = np.array([lo for lo, _ in bounds], float)
+        hi_b = np.array([hi for _, hi in bounds], float)
+
+        def at(u):  # (a point the optimizer puts on a bound stays on it: x0 + u s rounds past it)
+            return np.clip(x0 + u * scale, lo_b, hi_b)
 
         def fg(u):  # log L and its forward-difference gradient (steps of 1e-3 standard errors)
-            x = x0 + u * scale
+            x = at(u)
             pts = [x]
             for i in range(len(x)):
                 uu = u.copy()
@@ -692,11 +701,10 @@ class Problem:
                 for i in np.flatnonzero(~np.isfinite(g)):
                     uu = u.copy()
                     uu[i] -= h
-                    g[i] = (fx - f(x0 + uu * scale)) / h
+                    g[i] = (fx - f(at(uu))) / h
             g = np.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
             return -fx, -g
 
         res = minimize(fg, np.zeros(len(x0)), jac=True, method="L-BFGS-B", bounds=ub,
                        options={"maxiter": maxiter, "ftol": 1e-10, "gtol": 1e-2, "maxls": 30})
-        u = best["u"]
-        return x0 + u * scale, best["f"], bool(res.success)
+        return at(best["u"]), best["f"], bool(res.success)
