@@ -16,6 +16,8 @@ import tempfile
 from pathlib import Path
 
 SOURCES = (Path(__file__).resolve().parent / "native" / "kalman.c",)
+HEADERS = (Path(__file__).resolve().parent / "native" / "pf_jacobi.h",)
+"""Headers the sources include (in the cache key, not compiled; shared with the native FMUs)."""
 _LIB = {}
 FLAGS = ("-shared", "-fPIC", "-O3", "-std=c99", "-fno-math-errno")
 """gcc's flags (no ``-march=native`` or fast-math: a shared cache must run anywhere, with the same
@@ -31,7 +33,8 @@ def _cache_dir() -> Path:
 
 def _compile() -> ctypes.CDLL | None:
     try:
-        tag = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES) + " ".join(FLAGS).encode()).hexdigest()[:16]
+        tag = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES + HEADERS)
+                             + " ".join(FLAGS).encode()).hexdigest()[:16]
     except OSError:  # an install without the C sources
         return None
     for d in (_cache_dir(), Path(tempfile.gettempdir()) / "peterfmu-cache"):

@@ -43,6 +43,8 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "pf_jacobi.h"
+
 /* lower Cholesky factor of the m x m matrix a (in place, lower triangle); 0 if not positive definite */
 static int chol(double *a, int m)
 {
@@ -104,46 +106,6 @@ static void mm(const double *a, const double *b, double *c, int r, int m, int q)
     }
 }
 
-
-/* eigen-decomposition of the symmetric m x m matrix a (destroyed) by cyclic Jacobi rotations:
- * a = V diag(w) V', V's columns orthonormal (row-major, column j the j-th eigenvector) */
-static void jacobi_eig(double *a, int m, double *w, double *V)
-{
-    for (int i = 0; i < m * m; i++) V[i] = 0.0;
-    for (int i = 0; i < m; i++) V[i * m + i] = 1.0;
-    for (int sweep = 0; sweep < 60; sweep++) {
-        double off = 0.0, diag = 0.0;
-        for (int i = 0; i < m; i++) {
-            diag += a[i * m + i] * a[i * m + i];
-            for (int j = i + 1; j < m; j++) off += a[i * m + j] * a[i * m + j];
-        }
-        if (!(off > 1e-34 * diag)) break;
-        for (int p = 0; p < m; p++)
-            for (int q = p + 1; q < m; q++) {
-                double apq = a[p * m + q];
-                if (apq == 0.0) continue;
-                double theta = (a[q * m + q] - a[p * m + p]) / (2.0 * apq);
-                double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
-                double c = 1.0 / sqrt(t * t + 1.0), sn = t * c;
-                for (int k = 0; k < m; k++) {  /* columns p, q */
-                    double akp = a[k * m + p], akq = a[k * m + q];
-                    a[k * m + p] = c * akp - sn * akq;
-                    a[k * m + q] = sn * akp + c * akq;
-                }
-                for (int k = 0; k < m; k++) {  /* rows p, q */
-                    double apk = a[p * m + k], aqk = a[q * m + k];
-                    a[p * m + k] = c * apk - sn * aqk;
-                    a[q * m + k] = sn * apk + c * aqk;
-                }
-                for (int k = 0; k < m; k++) {
-                    double vkp = V[k * m + p], vkq = V[k * m + q];
-                    V[k * m + p] = c * vkp - sn * vkq;
-                    V[k * m + q] = sn * vkp + c * vkq;
-                }
-            }
-    }
-    for (int i = 0; i < m; i++) w[i] = a[i * m + i];
-}
 
 /* fold the diffuse columns [lo, mid) in, given the columns [mid, hi) (their posterior for fixed
  * others, a Schur complement of S): returns 0 if that block of S is not well conditioned (smallest
@@ -471,14 +433,13 @@ static int offset_constants(int n, int p, int d, int lo, const double *A, const 
 #define EXCESS_WORTH 1e3
 #define RUN_MIN 64
 
-/* the first of the next `need` samples (from k) that misses a channel, or k + need if none */
-static long complete_run(const double *y, int N, int p, long k, long need)
+/* whether the samples [k, k + need) (those of them before N) miss no channel */
+static int complete_ahead(const double *y, int N, int p, long k, long need)
 {
-    long end = k + need < N ? k + need : N;
-    for (long j = k; j < end; j++)
+    for (long j = k; j < k + need && j < N; j++)
         for (int c = 0; c < p; c++)
-            if (!isfinite(y[(size_t)j * p + c])) return j;
-    return end;
+            if (!isfinite(y[(size_t)j * p + c])) return 0;
+    return 1;
 }
 
 int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double *A, const double *Q,
@@ -717,7 +678,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             gap *= (double)(N - k);
             int close = 0, r_ex = 0;
             if (excess && gap <= EXCESS_WORTH
-                && complete_run(y, N, p, k + 1, RUN_MIN) == (k + 1 + RUN_MIN < N ? k + 1 + RUN_MIN : N) && k + 1 < N) {
+                && k + 1 < N && complete_ahead(y, N, p, k + 1, RUN_MIN)) {
                 /* exact at any sample: P = Pinf + Ex, and the filter from P is the steady one with the
                  * predicted state offset by x ~ N(0, Ex) (Pinf is the Riccati map's fixed point),
                  * x = Ev w, w ~ N(0, I) carried in the slots. Ex >= 0 (the Riccati map is monotone and
@@ -729,7 +690,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                         Ex[(size_t)i * n + j] = (0.5 * (P[(size_t)i * n + j] + P[(size_t)j * n + i])
                                                  - 0.5 * (Pinf[(size_t)i * n + j] + Pinf[(size_t)j * n + i]))
                                                 / (sdx[i] * sdx[j]);
-                jacobi_eig(Ex, n, ew, Ev);
+                pf_jacobi(Ex, n, 1e-34, ew, Ev);
                 double big = 0.0;
                 for (int i = 0; i < n; i++) big = fmax(big, fabs(ew[i]));
                 int bad = 0;

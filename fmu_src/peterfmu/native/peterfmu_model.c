@@ -16,6 +16,7 @@
 
 #include "peterfmu_kinematics.h"
 #include "peterfmu_model.h"
+#include "pf_jacobi.h"
 
 /* ---------------------------------------------------------------- small dense linear algebra */
 
@@ -61,37 +62,12 @@ static int solve(int n, int m, double *a, double *b)
  * eigenvalues, from cyclic Jacobi rotations (n <= 8: a few sweeps); inf where not positive */
 static double sym_condition(int n, const double *m)
 {
-    double a[PF_MAX_COORDS * PF_MAX_COORDS];
+    double a[PF_MAX_COORDS * PF_MAX_COORDS], w[PF_MAX_COORDS];
     memcpy(a, m, sizeof(double) * n * n);
-    for (int sweep = 0; sweep < 60; sweep++) {
-        double off = 0.0, diag = 0.0;
-        for (int i = 0; i < n; i++) {
-            diag += a[i * n + i] * a[i * n + i];
-            for (int j = i + 1; j < n; j++) off += a[i * n + j] * a[i * n + j];
-        }
-        if (!(off > 1e-32 * diag)) break;
-        for (int p = 0; p < n; p++)
-            for (int q = p + 1; q < n; q++) {
-                double apq = a[p * n + q];
-                if (apq == 0.0) continue;
-                double theta = (a[q * n + q] - a[p * n + p]) / (2.0 * apq);
-                double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
-                double c = 1.0 / sqrt(t * t + 1.0), sn = t * c;
-                for (int k = 0; k < n; k++) { /* columns p, q */
-                    double akp = a[k * n + p], akq = a[k * n + q];
-                    a[k * n + p] = c * akp - sn * akq;
-                    a[k * n + q] = sn * akp + c * akq;
-                }
-                for (int k = 0; k < n; k++) { /* rows p, q */
-                    double apk = a[p * n + k], aqk = a[q * n + k];
-                    a[p * n + k] = c * apk - sn * aqk;
-                    a[q * n + k] = sn * apk + c * aqk;
-                }
-            }
-    }
+    pf_jacobi(a, n, 1e-32, w, NULL);
     double lo = INFINITY, hi = 0.0;
     for (int i = 0; i < n; i++) {
-        double e = a[i * n + i];
+        double e = w[i];
         if (!(e > 0.0)) return INFINITY;
         if (e < lo) lo = e;
         if (e > hi) hi = e;
