@@ -297,3 +297,27 @@ def test_a_fit_whose_optimum_is_on_a_bound_reaches_it():
     f = guarded(lambda x: 1e4 * x[0], bounds)
     x, fx, _ = pb._maximize(f, np.array([0.0]), bounds, f(np.array([0.0])), 50)
     assert x[0] == pytest.approx(0.2, abs=1e-12) and fx == pytest.approx(2000.0, rel=1e-12)
+
+
+def test_whittle_levels_recover_the_levels_of_an_averaged_periodogram():
+    """Coefficients of a spectrum linear in them (a Lorentzian line driven by a force, a white
+    floor) from an 8-segment averaged periodogram drawn about it: the Whittle optimum within 10 % of
+    the truth (the line's ~160 bins give its level ~3 % statistical). Where the line is a half-width off in the data
+    (a model that misplaces it), relative least squares leave the force at less than half its
+    value, the Whittle optimum above it, as the exact likelihood pays for the line's power."""
+    from peterfmu.exact import whittle_levels
+    rng = np.random.default_rng(4)
+    f = np.linspace(0.0, 2.0, 2000)
+
+    def line(f0):
+        return 1.0 / ((f - f0) ** 2 + 0.05 ** 2)
+
+    X = np.stack([line(1.0), np.ones_like(f)], axis=-1)
+    truth = np.array([0.25, 1.0])  # the line 100 times the floor at its peak
+    data = (X @ truth) * rng.chisquare(16, f.size) / 16
+    c = whittle_levels(X, data)
+    np.testing.assert_allclose(c, truth, rtol=0.1)
+    moved = (np.stack([line(1.05), np.ones_like(f)], axis=-1) @ truth) * rng.chisquare(16, f.size) / 16
+    rel = whittle_levels(X, moved, iterations=0)
+    whi = whittle_levels(X, moved)
+    assert rel[0] < 0.5 * truth[0] < truth[0] < whi[0]

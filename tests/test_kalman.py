@@ -238,3 +238,13 @@ def test_a_record_that_never_sees_a_direction_of_the_start_is_refused():
     sys = kalman.discretize(lin, kalman.Noise(), 2.0)
     with pytest.raises(np.linalg.LinAlgError, match="does not determine the start"):
         kalman.loglike(np.zeros((1, 6)), sys)
+
+
+def test_whiteness_of_a_channel_without_innovations_is_nan_not_a_crash():
+    """A channel whose innovations are all missing (the start never folded in before the end, or
+    the channel lost) has no Ljung-Box statistic: NaN for Q and p, no division by zero."""
+    from peterfmu.residuals import ljung_box
+    q, pv = ljung_box(np.full(100, np.nan))
+    assert np.isnan(q) and np.isnan(pv)
+    q, pv = ljung_box(np.r_[np.random.default_rng(1).normal(size=200), np.full(50, np.nan)])
+    assert np.isfinite(q) and 0.0 <= pv <= 1.0

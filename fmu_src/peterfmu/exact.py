@@ -60,6 +60,60 @@ def guarded(fn, bounds):
     return f
 
 
+def whittle_levels(design, data, iterations: int = 30):
+    """Non-negative coefficients c of a spectrum linear in them, S = design @ c, by the Whittle
+    likelihood of the averaged periodogram ``data``: minimum of sum (data / S + log S).
+
+    Fisher scoring of that likelihood is a least-squares fit of ``data`` with weights 1 / S^2
+    (non-negative, :func:`scipy.optimize.nnls`), repeated with S of the last solution, each step
+    halved until the objective falls. The first weights are 1 / data^2 (relative errors), which
+    alone miss a line the model misplaces (a relative error is at most 1 where the model is far
+    below the data, while the likelihood pays data / S).
+
+    Parameters
+    ----------
+    design : ndarray (..., k)
+        Each coefficient's spectrum in every bin and channel.
+    data : ndarray (...)
+        The measured spectrum, same units.
+    iterations : int
+        Most scoring steps.
+
+    Returns
+    -------
+    ndarray (k,)
+    """
+    X = design.reshape(-1, design.shape[-1])
+    P = np.maximum(data.ravel(), 1e-300)
+
+    def solve(w):
+        Aw = X * w[:, None]
+        colscale = np.maximum(np.max(np.abs(Aw), axis=0), 1e-300)
+        c, _ = nnls(Aw / colscale, P * w, maxiter=50 * X.shape[1])
+        return c / colscale
+
+    def objective(c):
+        S = X @ c
+        return np.inf if not np.all(S > 0) else float(np.sum(P / S + np.log(S)))
+
+    c = solve(1.0 / P)
+    best = objective(c)
+    for _ in range(iterations):
+        S = X @ c
+        if not np.all(S > 0):
+            break
+        new = solve(1.0 / S)
+        for _ in range(20):
+            v = objective(new)
+            if v < best:
+                break
+            new = 0.5 * (new + c)
+        if not v < best - 1e-9 * abs(best):
+            break
+        c, best = new, v
+    return c
+
+
 class FitError(RuntimeError):
     """A fit that could not be carried out (no valid model near the start, a singular filter)."""
 
@@ -307,11 +361,15 @@ class Problem:
                                           nperseg=nper, scale=np.ones(len(self.channels)))
         return self._spectra
 
-    def noise_start(self, effects=(), params=None) -> dict:
+    def noise_start(self, effects=(), params=None, every: bool = False):
         """Noise levels from the record's Welch auto-spectra: non-negative least squares of the model's
         sampled spectrum (exact, aliasing included: C (z - A_d)^-1 Q_d,i (z - A_d)^-H C' per input,
-        plus the white sensor floor) against the data, relative errors, bins near the model's lines
-        left out (a line's height is its ringing, not the forcing)."""
+        plus the white sensor floor) against the data, bins near the model's lines left out (a
+        line's height is its ringing, not the forcing): by relative errors and by the Whittle
+        likelihood (:func:`whittle_levels`), whichever start has the higher exact log L, or with
+        ``every`` both (a list, the better first). (The first is close where the model has the
+        record's lines; the second where the model misplaces one, which the exact optimum pays for
+        with a much larger forcing. Neither always leads to the better optimum.)"""
         sp = self.spectra
         lin = self.linear(effects, params)
         A, B, Cs, _ = lin.state_space()
@@ -344,11 +402,21 @@ class Problem:
             col[:, j] = self.fs / 2.0  # a one-sided ASD a: variance a^2 fs / 2 per sample, white
             design.append(col)
             names.append(f"sensor_{c}")
-        w = 1.0 / np.maximum(data[keep], 1e-300)
-        Amat = np.column_stack([(d[keep] * w).ravel() for d in design])
-        colscale = np.maximum(np.max(np.abs(Amat), axis=0), 1e-300)
-        coef, _ = nnls(Amat / colscale, np.ones(Amat.shape[0]), maxiter=50 * Amat.shape[1])
-        coef = coef / colscale
+        X = np.stack([d[keep] for d in design], axis=-1)
+        found = []
+        for iterations in (0, 30):  # relative least squares, then the Whittle likelihood's optimum
+            levels = self._levels_from(names, whittle_levels(X, data[keep], iterations))
+            try:
+                ll = self.profile(effects, params, levels)[0]
+            except INVALID:
+                ll = -np.inf
+            found.append((ll, iterations, levels))
+        found.sort(key=lambda t: (-t[0], t[1]))
+        return [lv for _, _, lv in found] if every else found[0][2]
+
+    def _levels_from(self, names, coef) -> dict:
+        """Noise levels (ASDs) from the spectral coefficients of ``names`` (the variances), with the
+        floors and the readout-noise states' starts."""
         levels = {}
         for n, cf in zip(names, coef):
             levels[n] = math.sqrt(max(cf, 0.0))
@@ -453,21 +521,38 @@ class Problem:
 
     def fit(self, effects=(), names=(), params=None, levels=None, free_noise=True, maxiter=200) -> ExactFit:
         """Maximise log L over the physical parameters ``names`` (from ``params``) and, with
-        ``free_noise``, the noise levels (from ``levels``, default :meth:`noise_start` of this model).
+        ``free_noise``, the noise levels (from ``levels``, default :meth:`noise_start` of this model;
+        a fit of the noise alone without ``levels`` is made from both of its starts, the better kept).
 
-        In two stages: the physical parameters alone with the noise held, then everything together
-        (from a start far from the optimum, the noise levels of a joint search wander off to make up
-        for a misplaced line before the line moves)."""
+        In three stages: the physical parameters alone with the noise held, the noise alone, then
+        everything together (from a start far from the optimum, the noise levels of a joint search
+        wander off to make up for a misplaced line before the line moves, and a joint search from
+        levels that made up for a misplaced line follows a narrow valley)."""
         effects = tuple(effects)
         params = dict(params or {})
         v0 = self.values(effects, params).values
         params = {**params, **{n: float(params.get(n, v0[n])) for n in names}}
+        if levels is None and not names and free_noise:  # the noise alone: from both spectral starts
+            fits = []
+            for start in self.noise_start(effects, params, every=True):
+                try:
+                    fits.append(self.fit(effects, (), params, start, True, maxiter))
+                except FitError:
+                    continue
+            if not fits:
+                raise FitError("no valid model at the start of the fit of the noise")
+            best = max(fits, key=lambda f: f.loglike)
+            best.evaluations = sum(f.evaluations for f in fits)
+            return best
         levels = dict(levels or self.noise_start(effects, params))
         n0 = self.evaluations
         ok = True
         if names:
             params, levels, ll, ok = self._stage(effects, names, params, levels, [], maxiter)
         free_levels = [n for n in self.level_names if n != self.reference] if free_noise else []
+        if free_levels and names:  # the noise alone for the moved lines, then everything together
+            params, levels, ll, ok2 = self._stage(effects, (), params, levels, free_levels, maxiter)
+            ok = ok and ok2
         if free_levels or not names:
             params, levels, ll, ok2 = self._stage(effects, names, params, levels, free_levels, maxiter)
             ok = ok and ok2

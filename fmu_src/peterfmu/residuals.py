@@ -93,9 +93,12 @@ class Comparison:
 
 def ljung_box(e, lags: int = LB_LAGS):
     """Ljung-Box statistic Q of the series ``e`` (NaN skipped as gaps: lag products across them
-    dropped) and its chi-square p-value with ``lags`` degrees of freedom."""
+    dropped) and its chi-square p-value with ``lags`` degrees of freedom; NaN for a series with
+    fewer than ``lags + 2`` samples (a channel whose innovations are all missing)."""
     e = np.asarray(e, float)
     ok = np.isfinite(e)
+    if ok.sum() < lags + 2:
+        return float("nan"), float("nan")
     x = np.where(ok, e - np.nanmean(e), 0.0)
     n = int(ok.sum())
     c0 = float(np.sum(x * x)) / n
@@ -171,7 +174,9 @@ def compare_fit(problem, fit) -> Comparison:
     whiteness = {}
     for j, c in enumerate(problem.channels):
         q, pval = ljung_box(innov[:, j])
-        whiteness[c] = {"ljung_box": q, "p_value": pval, "variance": float(np.nanvar(innov[:, j]))}
+        seen = np.isfinite(innov[:, j])
+        whiteness[c] = {"ljung_box": q, "p_value": pval,
+                        "variance": float(np.var(innov[seen, j])) if seen.any() else float("nan")}
     from .modes import normal_modes
     try:
         mm = normal_modes(problem.linear(fit.effects, fit.parameters))
