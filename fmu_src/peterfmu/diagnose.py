@@ -244,12 +244,13 @@ def _try(c, pb, current, say):
 
 
 def _full_fit(pb, f):
-    """``f`` fitted again with every noise level free, from its own levels and from the record's
-    spectra's for its model (a model that lacked a line left some levels at the ends of their
-    ranges; the joint fit from there can stay in a worse optimum, and from the spectra's in another
-    one): the better of the two, never below ``f``."""
+    """``f`` fitted again with every noise level free, from its own levels and from both of the
+    record's spectral starts for its model (:meth:`peterfmu.exact.Problem.noise_start`: a model
+    that lacked a line left some levels at the ends of their ranges; the joint fit from there can
+    stay in a worse optimum, and from each spectral start in another one): the best, never below
+    ``f``."""
     best = f
-    for levels in (f.levels, None):
+    for levels in [f.levels] + pb.noise_start(f.effects, f.parameters, every=True):
         try:
             g = pb.fit(f.effects, f.names, params=f.parameters, levels=levels)
         except FitError:

@@ -524,10 +524,9 @@ class Problem:
         ``free_noise``, the noise levels (from ``levels``, default :meth:`noise_start` of this model;
         a fit of the noise alone without ``levels`` is made from both of its starts, the better kept).
 
-        In three stages: the physical parameters alone with the noise held, the noise alone, then
-        everything together (from a start far from the optimum, the noise levels of a joint search
-        wander off to make up for a misplaced line before the line moves, and a joint search from
-        levels that made up for a misplaced line follows a narrow valley)."""
+        In two stages: the physical parameters alone with the noise held, then everything together
+        (from a start far from the optimum, the noise levels of a joint search wander off to make up
+        for a misplaced line before the line moves)."""
         effects = tuple(effects)
         params = dict(params or {})
         v0 = self.values(effects, params).values
@@ -550,9 +549,6 @@ class Problem:
         if names:
             params, levels, ll, ok = self._stage(effects, names, params, levels, [], maxiter)
         free_levels = [n for n in self.level_names if n != self.reference] if free_noise else []
-        if free_levels and names:  # the noise alone for the moved lines, then everything together
-            params, levels, ll, ok2 = self._stage(effects, (), params, levels, free_levels, maxiter)
-            ok = ok and ok2
         if free_levels or not names:
             params, levels, ll, ok2 = self._stage(effects, names, params, levels, free_levels, maxiter)
             ok = ok and ok2
