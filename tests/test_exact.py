@@ -321,3 +321,15 @@ def test_whittle_levels_recover_the_levels_of_an_averaged_periodogram():
     rel = whittle_levels(X, moved, iterations=0)
     whi = whittle_levels(X, moved)
     assert rel[0] < 0.5 * truth[0] < truth[0] < whi[0]
+
+
+def test_a_noise_fit_of_a_model_lacking_the_doublet_keeps_the_better_of_its_starts():
+    """The ideal model on a record with a hidden anisotropy (1 h at 4 Hz, the bench's record): its
+    noise has several optima, and the one reached from the spectral start with the higher log L
+    at the start is not the best (here 6.7e4 lower than the other start's). The fit of the noise
+    alone runs from both and keeps the better, to 1e-6 of it."""
+    from peterfmu.bench import _record
+    pb = Problem(as_measurement(_record(3600.0, 4.0)), "single")
+    alone = [pb.fit(levels=st).loglike for st in pb.noise_start((), {}, every=True)]
+    assert max(alone) - min(alone) > 1e3  # (the claim's premise: the starts lead to different optima)
+    assert pb.fit().loglike >= max(alone) - 1e-6
