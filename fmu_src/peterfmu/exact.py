@@ -367,7 +367,7 @@ class Problem:
         plus the white sensor floor) against the data, bins near the model's lines left out (a
         line's height is its ringing, not the forcing): by relative errors and by the Whittle
         likelihood (:func:`whittle_levels`), whichever start has the higher exact log L, or with
-        ``every`` both (a list, the better first). (The first is close where the model has the
+        ``every`` both (a list, one entry where they coincide; no log L evaluated). (The first is close where the model has the
         record's lines; the second where the model misplaces one, which the exact optimum pays for
         with a much larger forcing. Neither always leads to the better optimum.)"""
         sp = self.spectra
@@ -403,16 +403,20 @@ class Problem:
             design.append(col)
             names.append(f"sensor_{c}")
         X = np.stack([d[keep] for d in design], axis=-1)
-        found = []
-        for iterations in (0, 30):  # relative least squares, then the Whittle likelihood's optimum
-            levels = self._levels_from(names, whittle_levels(X, data[keep], iterations))
+        # relative least squares, then the Whittle likelihood's optimum (the same where it takes no step)
+        starts = [self._levels_from(names, whittle_levels(X, data[keep], iterations)) for iterations in (0, 30)]
+        if starts[1] == starts[0]:
+            starts = starts[:1]
+        if every:
+            return starts
+
+        def loglike(levels):
             try:
-                ll = self.profile(effects, params, levels)[0]
+                return self.profile(effects, params, levels)[0]
             except INVALID:
-                ll = -np.inf
-            found.append((ll, iterations, levels))
-        found.sort(key=lambda t: (-t[0], t[1]))
-        return [lv for _, _, lv in found] if every else found[0][2]
+                return -np.inf
+
+        return max(starts, key=loglike)
 
     def _levels_from(self, names, coef) -> dict:
         """Noise levels (ASDs) from the spectral coefficients of ``names`` (the variances), with the

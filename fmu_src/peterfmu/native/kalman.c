@@ -182,6 +182,15 @@ static int fold(int n, int d, int lo, int mid, int hi, double *S, double *s, dou
     return 1;
 }
 
+/* the excess w ~ N(0, I) in the slots [lo, wend) integrated out where a steady stretch ends: its
+ * block of S gains the prior's unit precision, then the fold; 0 if that fails (round-off only) */
+static int fold_excess(int n, int dd, int lo, int wend, double *S, double *s, double *a, double *Am, double *P,
+                       double *logdet, double *quad, double *work)
+{
+    for (int i = lo; i < wend; i++) S[(size_t)i * dd + i] += 1.0;
+    return fold(n, dd, lo, wend, dd, S, s, a, Am, P, logdet, quad, 0.0, work, NULL);
+}
+
 /* the steady gain: Linf = chol(C Pinf C' + R), AG = A Pinf C' Linf^-T; 0 if not positive definite */
 static int steady_gain(int n, int p, const double *A, const double *C, const double *R, const double *Pinf,
                        double *G, double *Linf, double *AG, double *ld, double *sdinf)
@@ -541,9 +550,8 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             nseg = 0;
             steady = 0;
             memcpy(P, Pinf, sizeof(double) * n * n);
-            if (lo < wend) {  /* the excess w ~ N(0, I): its block of S gains the prior's precision */
-                for (int i = lo; i < wend; i++) S[(size_t)i * dd + i] += 1.0;
-                if (!fold(n, dd, lo, wend, dd, S, s, a, Am, P, &logdet, &quad, 0.0, work, NULL)) { status = -3; break; }
+            if (lo < wend) {
+                if (!fold_excess(n, dd, lo, wend, S, s, a, Am, P, &logdet, &quad, work)) { status = -3; break; }
                 lo = wend;
                 c = dd - lo;
             }
@@ -749,9 +757,8 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                           work2);
             memcpy(P, Pinf, sizeof(double) * n * n);
         }
-        if (lo >= base && lo < wend) {  /* the excess, with its prior */
-            for (int i = lo; i < wend; i++) S[(size_t)i * dd + i] += 1.0;
-            if (!fold(n, dd, lo, wend, dd, S, s, a, Am, P, &logdet, &quad, 0.0, work, NULL)) status = -3;
+        if (lo >= base && lo < wend) {
+            if (!fold_excess(n, dd, lo, wend, S, s, a, Am, P, &logdet, &quad, work)) status = -3;
             lo = wend;
         }
         if (!status && lo == 0 && d1 > 0) {  /* the start never folded in alone: now, then the offsets */
