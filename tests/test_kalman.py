@@ -248,3 +248,57 @@ def test_whiteness_of_a_channel_without_innovations_is_nan_not_a_crash():
     assert np.isnan(q) and np.isnan(pv)
     q, pv = ljung_box(np.r_[np.random.default_rng(1).normal(size=200), np.full(50, np.nan)])
     assert np.isfinite(q) and 0.0 <= pv <= 1.0
+
+
+GRADIENT_CASES = {  # name: (model, effects, noise, fs, samples, gaps)
+    "single, anisotropy and damping, gaps": ("single", ("swing_anisotropy", "damping"), kalman.Noise(), 2.0, 4000,
+                                             True),
+    "single, coloured noise and drifts": ("single", ("swing_anisotropy",), kalman.Noise(
+        red_hz=(0.05,), red_asd=((2e-9,) * 3 + (2e-8,) * 3,), drift_asd=(1e-10,) * 3 + (1e-9,) * 3), 4.0, 4000,
+        False),
+    "double, anisotropy, gaps": ("double", ("swing_anisotropy",), kalman.Noise(), 2.0, 4000, True),
+}
+
+
+@pytest.mark.parametrize("name", list(GRADIENT_CASES))
+def test_the_adjoint_gradient_equals_central_differences_of_log_l(name):
+    """kalman.gradient (a recorded run, frozen runs over the non-steady samples, one reverse sweep
+    over the steady ones) equals central differences of the C loop's log-determinant and quadratic
+    sums by every parameter: an effect's, the forces' and the sensors' log levels; with a ringing
+    start, offsets, a gap and a missing channel (three steady stretches), coloured noise and drifts,
+    single and double. Tolerance 2e-6 of the largest component, seen up to 6e-7 (the gradient
+    differences only small matrices, with steps of 1e-6 and 1e-4 in the parameters and the log
+    levels)."""
+    model, effects, noise, fs, N, gaps = GRADIENT_CASES[name]
+    names = ["aniso_eps", "aniso_alpha"] + (["loss_swing"] if "damping" in effects else [])
+    x0 = np.array([0.01, 0.3] + ([0.01] if "damping" in effects else [])
+                  + list(np.log(noise.force_asd)) + list(np.log(noise.sensor_asd)))
+    k = len(names)
+
+    def system(x):
+        nz = kalman.Noise(tuple(np.exp(x[k:k + 6])), tuple(np.exp(x[k + 6:k + 12])), noise.offset, noise.drift_asd,
+                          noise.red_hz, noise.red_asd)
+        return kalman.discretize(assemble(model, dict(zip(names, x[:k])), resolve(effects)), nz, fs)
+
+    y = simulate(system(x0), N, np.random.default_rng(11), start=1e-5)
+    if gaps:
+        y[N // 3:N // 3 + 40] = np.nan
+        y[N // 2:N // 2 + 20, 2] = np.nan
+    h = np.array([1e-6] * k + [1e-4] * 12)
+    g = kalman.gradient(y, system, x0, h, always=True)
+    assert g is not None and g.value.value == pytest.approx(kalman.loglike(y, system(x0)).value, rel=1e-12)
+    def central(i, step):
+        # (the covariance recursion throughout: the steady gain's switch moves with the parameters,
+        # exact but with round-off of ~1e-10 of log L, which steps of 1e-4 magnify to ~1e-5 here)
+        xp, xm = x0.copy(), x0.copy()
+        xp[i] += step
+        xm[i] -= step
+        rp, rm = kalman.loglike(y, system(xp), steady=False), kalman.loglike(y, system(xm), steady=False)
+        return np.array([rp.logdet - rm.logdet, rp.quadratic - rm.quadratic]) / (2 * step)
+
+    # (Richardson's extrapolation of steps 5 and 10 times the gradient's, truncation ~h^4: log L's
+    # third derivative by the anisotropy is large, one step of 1e-6 is off by 1.4e-6 of it, and
+    # smaller ones lose digits)
+    fd = np.array([(4 * central(i, 5 * h[i]) - central(i, 10 * h[i])) / 3 for i in range(len(x0))]).T
+    for got, want in ((g.logdet, fd[0]), (g.quadratic, fd[1])):
+        np.testing.assert_allclose(got, want, rtol=0, atol=2e-6 * np.max(np.abs(want)))

@@ -15,7 +15,8 @@ likelihood
     One evaluation of the exact likelihood (:func:`peterfmu.kalman.loglike`, the C loop) of a 1-day,
     25 Hz, 6-channel record (quick: 2 h) under the single and the double pendulum: seconds, the best
     of three, with and without the channel offsets, and the samples at which the start was folded in
-    and the steady gain taken.
+    and the steady gain taken; and the adjoint gradient of log L by every noise level
+    (:func:`peterfmu.kalman.gradient`), in seconds and in evaluations.
 diagnosis
     ``diagnose`` on a 2 h, 25 Hz, 6-channel record (quick: 20 min) and a 1-day record (not in
     quick): wall time, peak memory, and the ratio to one ``scipy.signal.welch`` pass over the
@@ -198,11 +199,30 @@ def likelihood(quick: bool, workdir: Path, progress=print) -> dict:
                 r = kalman.loglike(syn.outputs, s)
                 best = min(best, time.perf_counter() - t0)
             row[label] = {"seconds": best, "fold_at": r.fold_at, "steady_at": r.steady_at}
+        # the adjoint gradient by every noise level (log ASDs of the driven inputs and the sensors)
+        base = kalman.Noise()
+        inputs = [i for i, a in enumerate(base.force_asd) if model == "double" or i not in (3, 4)]
+        x = np.log(np.array([base.force_asd[i] for i in inputs] + list(base.sensor_asd)))
+
+        def system(u, inputs=inputs, model=model):
+            force = np.zeros(6)
+            force[inputs] = np.exp(u[:len(inputs)])
+            return kalman.discretize(assemble(model), kalman.Noise(tuple(force), tuple(np.exp(u[len(inputs):]))), 25.0)
+
+        best = np.inf
+        for _ in range(3):
+            t0 = time.perf_counter()
+            g = kalman.gradient(syn.outputs, system, x, np.full(len(x), 1e-4), threads=2)
+            best = min(best, time.perf_counter() - t0)
+        row["gradient"] = {"seconds": best, "parameters": len(x), "adjoint": g is not None and g.logdet is not None,
+                           "evaluations": best / row["offsets"]["seconds"]}
         out[model] = {"samples": len(syn.outputs), **row}
         progress(f"  {model}: {len(syn.outputs)} samples x 6 channels, one evaluation {row['offsets']['seconds']:.3f} s "
                  f"({row['no offsets']['seconds']:.3f} s without offsets, {row['barely driven']['seconds']:.3f} s "
                  f"with the bounce and torsion barely driven), steady gain from sample "
-                 f"{row['offsets']['steady_at']} ({row['barely driven']['steady_at']})")
+                 f"{row['offsets']['steady_at']} ({row['barely driven']['steady_at']}); the gradient by "
+                 f"{len(x)} noise levels {best:.3f} s ({row['gradient']['evaluations']:.1f} evaluations; "
+                 f"forward differences: {len(x) + 1})")
     return out
 
 

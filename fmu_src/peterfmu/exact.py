@@ -283,6 +283,7 @@ class Problem:
         self.reference = f"sensor_{self.channels[0]}"
         self.threads = threads or max(1, min(len(os.sched_getaffinity(0)), 8))
         self.evaluations = 0
+        self.gradients = 0
         self._spectra = None
         self.segment_s = segment_s
         if segment_s is not None and not (segment_s >= 0 and math.isfinite(segment_s)):
@@ -627,41 +628,9 @@ class Problem:
             lo, hi = bounds[i]
             if x[i] - h[i] < lo or x[i] + h[i] > hi:
                 held[i] = True
-        pts, index = [], []
-        for i in range(k):
-            for s in (+1, -1):
-                xx = x.copy()
-                xx[i] += s * h[i]
-                pts.append(xx)
-                index.append((i, i, s, s))
-        for i in range(k):
-            for j in range(i + 1, k):
-                for si, sj in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
-                    xx = x.copy()
-                    xx[i] += si * h[i]
-                    xx[j] += sj * h[j]
-                    pts.append(xx)
-                    index.append((i, j, si, sj))
-        vals = self._map(f, pts)
-        H = np.zeros((k, k))
-        diag = {}
-        for (i, j, si, sj), v in zip(index, vals):
-            if i == j:
-                diag[(i, si)] = v
-        for i in range(k):
-            H[i, i] = (diag[(i, 1)] + diag[(i, -1)] - 2 * f0) / h[i] ** 2
-        # cross terms: the mean of the one-quadrant estimates s_i s_j (f(s_i, s_j) - f(s_i, 0) - f(0, s_j)
-        # + f0) / (h_i h_j) that are valid (a probe beyond the model's validity drops its quadrant)
-        quads = {}
-        for (i, j, si, sj), v in zip(index, vals):
-            if i != j:
-                with np.errstate(invalid="ignore"):  # (-inf - -inf beyond a bound: dropped below)
-                    q = si * sj * (v - diag[(i, si)] - diag[(j, sj)] + f0) / (h[i] * h[j])
-                if np.isfinite(q):
-                    quads.setdefault((i, j), []).append(q)
-        for i in range(k):
-            for j in range(i + 1, k):
-                H[i, j] = H[j, i] = float(np.mean(quads[(i, j)])) if (i, j) in quads else np.nan
+        H = self._hessian_of_gradients(fit, x, h, bounds, held)
+        if H is None:
+            H = self._hessian_of_values(f, f0, x, h)
         info = -H
         free = ~held & np.isfinite(np.diag(info)) & (np.diag(info) > 0)
         cov = np.full((k, k), np.nan)
@@ -704,6 +673,86 @@ class Problem:
                     unconstrained.append(n)
         return Covariance(tuple(names), x, cov, sw, tuple(names[i] for i in np.flatnonzero(held)),
                           tuple(unconstrained))
+
+    def _hessian_of_values(self, f, f0, x, h):
+        """log L's Hessian by central differences of its values: 2 k^2 evaluations."""
+        k = len(x)
+        pts, index = [], []
+        for i in range(k):
+            for s in (+1, -1):
+                xx = x.copy()
+                xx[i] += s * h[i]
+                pts.append(xx)
+                index.append((i, i, s, s))
+        for i in range(k):
+            for j in range(i + 1, k):
+                for si, sj in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                    xx = x.copy()
+                    xx[i] += si * h[i]
+                    xx[j] += sj * h[j]
+                    pts.append(xx)
+                    index.append((i, j, si, sj))
+        vals = self._map(f, pts)
+        H = np.zeros((k, k))
+        diag = {}
+        for (i, j, si, sj), v in zip(index, vals):
+            if i == j:
+                diag[(i, si)] = v
+        for i in range(k):
+            H[i, i] = (diag[(i, 1)] + diag[(i, -1)] - 2 * f0) / h[i] ** 2
+        # cross terms: the mean of the one-quadrant estimates s_i s_j (f(s_i, s_j) - f(s_i, 0) - f(0, s_j)
+        # + f0) / (h_i h_j) that are valid (a probe beyond the model's validity drops its quadrant)
+        quads = {}
+        for (i, j, si, sj), v in zip(index, vals):
+            if i != j:
+                with np.errstate(invalid="ignore"):  # (-inf - -inf beyond a bound: dropped below)
+                    q = si * sj * (v - diag[(i, si)] - diag[(j, sj)] + f0) / (h[i] * h[j])
+                if np.isfinite(q):
+                    quads.setdefault((i, j), []).append(q)
+        for i in range(k):
+            for j in range(i + 1, k):
+                H[i, j] = H[j, i] = float(np.mean(quads[(i, j)])) if (i, j) in quads else np.nan
+        return H
+
+    def _hessian_of_gradients(self, fit, x, h, bounds, held):
+        """log L's Hessian by central differences of its adjoint gradient (2 k gradients, about 6 k
+        evaluations, instead of 2 k^2), symmetrized; the rows of ``held`` parameters from the
+        others' columns. None where a gradient is not to be had (then :meth:`_hessian_of_values`)."""
+        k = len(x)
+        nf = len(fit.names)
+
+        def system(xx):
+            p = {**fit.parameters, **dict(zip(fit.names, xx[:nf]))}
+            lv = {n: math.exp(u) for n, u in zip(self.level_names, xx[nf:])}
+            return self.system(fit.effects, p, lv)
+
+        cols = np.full((k, k), np.nan)
+        for i in range(k):
+            if held[i]:
+                continue
+            g = []
+            for s in (+1, -1):
+                xx = x.copy()
+                xx[i] += s * h[i]
+                if any(not (lo <= v <= hi) for v, (lo, hi) in zip(xx, bounds)):
+                    return None
+                try:
+                    r = kalman.gradient(self.y, system, xx, 1e-3 * h, bounds, threads=self.threads,
+                                        against=k)  # (differences of values: k per gradient)
+                except INVALID:
+                    return None
+                if r is None or r.logdet is None:
+                    return None
+                self.evaluations += 1
+                self.gradients += 1
+                g.append(r.scaled(1.0))
+            cols[:, i] = (g[0] - g[1]) / (2 * h[i])
+        H = cols.copy()  # (cols[r, c]: the derivative of the gradient's r-th component by x_c)
+        both = np.isfinite(cols) & np.isfinite(cols.T)
+        H[both] = 0.5 * (cols + cols.T)[both]
+        mirror = ~np.isfinite(cols) & np.isfinite(cols.T)
+        H[mirror] = cols.T[mirror]
+        return H
 
     def _map(self, f, points):
         if self.threads > 1 and len(points) > 1:

@@ -69,7 +69,8 @@ def _library():
 
 _INT, _PTR, _DOUBLE = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
 _SIGNATURES = {  # the C functions' result and argument types
-    "pf_kalman": (_INT, [_INT] * 5 + [_PTR] * 9 + [_DOUBLE] * 2 + [_PTR] * 7),
+    "pf_kalman": (_INT, [_INT] * 5 + [_PTR] * 9 + [_DOUBLE] * 2 + [_PTR] * 7 + [_INT, _PTR, ctypes.c_long, _PTR, _PTR]),
+    "pf_adjoint": (_INT, [_INT] * 3 + [ctypes.c_long, _PTR, ctypes.c_long] + [_PTR] * 9),
 }
 
 
@@ -84,6 +85,11 @@ def _bind(name: str):
         f.restype, f.argtypes = _SIGNATURES[name]
         _LIB[name] = f
     return _LIB[name]
+
+
+def adjoint():
+    """The C function ``pf_adjoint`` (the reverse sweep of :func:`peterfmu.kalman.gradient`), or None."""
+    return _bind("pf_adjoint")
 
 
 def kalman():

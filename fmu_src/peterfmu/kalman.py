@@ -38,11 +38,13 @@ solution of the Riccati equation (found by doubling, :func:`riccati`).
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .model import OUTPUTS
+from .parameters import ParameterError
 from .statespace import _phi1, zoh
 
 
@@ -476,7 +478,7 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
     n, d = sys.X0.shape
     arrs = [np.ascontiguousarray(a, float) for a in (sys.A, sys.Q, sys.C, sys.R, sys.X0, sys.D, sys.P0)]
     pinf = np.ascontiguousarray(riccati(sys.A, sys.Q, sys.C, sys.R), float) if steady else None
-    out = np.zeros(6)
+    out = np.zeros(8)
     beta = np.zeros(max(d - sys.d1, 1))
     innov = np.empty((N, p)) if keep else None
     terms = np.empty(N) if keep else None
@@ -487,7 +489,16 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
                None if pinf is None else pinf.ctypes.data, STEADY_TOL, FOLD_PIVOT, out.ctypes.data,
                beta.ctypes.data, None if innov is None else innov.ctypes.data,
                None if terms is None else terms.ctypes.data, None if lvbuf is None else lvbuf.ctypes.data,
-               centred.ctypes.data, centre.ctypes.data)
+               centred.ctypes.data, centre.ctypes.data, 0, None, 0, None, None)
+    _raise_status(status, N, p, d)
+    m = int(out[2])
+    return LogLik(-0.5 * ((m - d) * math.log(2 * math.pi) + out[0] + out[1]), m, d, float(out[1]), float(out[0]),
+                  innov, terms, int(out[3]), int(out[4]),
+                  beta[:d - sys.d1] + sys.D[:, sys.d1:].T @ centre, int(out[5]))
+
+
+def _raise_status(status, N, p, d):
+    """The C loop's status as the LinAlgError it stands for (0: nothing)."""
     if status == N + 1:
         raise np.linalg.LinAlgError("the record does not determine the start: some direction of the initial "
                                     "state or an offset is never seen")
@@ -502,10 +513,264 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
     if status < 0:
         raise np.linalg.LinAlgError(f"the filter cannot run on this model ({p} channels, {d} diffuse "
                                     "components: at most 64 and 256)")
+
+
+@dataclass
+class Gradient:
+    """log L and the gradient of its two sums (:func:`gradient`).
+
+    Attributes
+    ----------
+    value : LogLik
+        log L at ``x``.
+    logdet, quadratic : ndarray (k,)
+        The derivatives of :attr:`LogLik.logdet` and :attr:`LogLik.quadratic` by ``x``.
+    """
+
+    value: "LogLik"
+    logdet: np.ndarray | None
+    quadratic: np.ndarray | None
+
+    def scaled(self, c: float) -> np.ndarray:
+        """The gradient of :meth:`LogLik.scaled` at the noise scale ``c`` (the gains do not depend on it)."""
+        return -0.5 * (self.logdet + self.quadratic / c)
+
+
+def _cheaper_than_differences(N, nonsteady, runs, evaluations):
+    """Whether :func:`gradient` costs less than ``evaluations`` of log L, counted in steady samples: a non-steady sample (covariance recursion, augmented columns) costs
+    about eight, a call about 500 (the Riccati solution, the model's assembly); the gradient is a
+    recorded run, the reverse sweep (about two runs) and ``runs`` frozen runs over the non-steady
+    samples. (A record with many gaps has many stretches, each with statistics to differentiate by.)"""
+    grad = 3 * N + runs * (8 * nonsteady + 500)
+    differences = evaluations * (N + 8 * nonsteady + 500)
+    return grad < differences
+
+
+def _steady_matrices(sys: Discrete, pinf):
+    """(A, AG, Li, H, Phi) of the steady loop: Li = Linf^-1 (Linf Linf' = C Pinf C' + R),
+    H = Li C, AG = A Pinf C' Li', Phi = A - AG H."""
+    F = sys.C @ pinf @ sys.C.T + np.diag(sys.R)
+    L = np.linalg.cholesky(0.5 * (F + F.T))
+    Li = np.linalg.solve(L, np.eye(len(L)))
+    H = Li @ sys.C
+    AG = sys.A @ pinf @ sys.C.T @ Li.T
+    return sys.A, AG, Li, H, sys.A - AG @ H
+
+
+class _Now:
+    """A call made at once, with a future's ``result``."""
+
+    def __init__(self, fn, *a):
+        self.value = fn(*a)
+
+    def result(self):
+        return self.value
+
+
+def _submit_once(memo, submit, fn, i, step):
+    """``submit(fn, i, step)`` once per (i, step); i = -1 with step 0: the point itself."""
+    key = (i, step)
+    if key not in memo:
+        memo[key] = submit(fn, i, step)
+    return memo[key]
+
+
+def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 1,
+             against: int | None = None) -> "Gradient | None":
+    """log L at ``x`` and the gradient of its sums by ``x``, exact to the central differences of
+    small matrices: about three evaluations of the record whatever the number of parameters.
+
+    The steady stretches (constant gain) carry nearly all samples. Their innovations reach log L
+    only through a few statistics per stretch (the sum of their squares, their sum, z of the
+    offsets' closed form, the state at the stretch's end: ``native/kalman.c``). So
+
+    * a recorded run keeps the schedule (fold, stretches), the statistics and the steady samples'
+      states and innovations;
+    * frozen runs (the record's non-steady samples only, the statistics as recorded) give the
+      explicit dependence: on ``x`` by central differences of steps ``h`` and on each statistic
+      (exactly: the quadratic sum is quadratic in them);
+    * one reverse sweep over the steady samples (``pf_adjoint``) turns the statistics' dependence
+      on the steady matrices (A, AG, Li, H, Phi) and on each stretch's start into seven sums,
+      contracted with those matrices' central differences.
+
+    Parameters
+    ----------
+    y : ndarray (N, p)
+    system : callable
+        ``system(x) -> Discrete``.
+    x, h : ndarray (k,)
+        The point and the difference steps.
+    bounds : sequence of (lo, hi), optional
+        A coordinate within a step of a bound is differenced one-sided, away from it.
+    always : bool
+        Also where differencing log L would be cheaper (short records with gaps).
+    threads : int
+        Threads for the frozen runs (the reverse sweep runs beside them).
+    against : int, optional
+        The evaluations of log L the alternative costs (default: forward differences, k + 1).
+
+    Returns
+    -------
+    Gradient, or None where it does not apply (no C library, a schedule the frozen runs cannot
+    follow, a step where the model is not valid): then difference log L. Where differences are
+    cheaper (or there is no steady stretch) the Gradient has only its value (``logdet`` None).
+    """
+    from . import fastlik
+    f, adj = fastlik.kalman(), fastlik.adjoint()
+    if f is None or adj is None:
+        return None
+    y = np.ascontiguousarray(y, float)
+    N, p = y.shape
+    x = np.asarray(x, float)
+    sys0 = system(x)
+    n, d = sys0.X0.shape
+    maxst = N // 64 + 2
+    SW = 1 + 2 * p + 4 * n  # q, sumlv, z, a at the end, a at the start, the last stretch's weights
+    centred = constant_channels(sys0).astype(np.intc)
+
+    def run(sys, mode, sched, stats, astore=None, lvbuf=None, centre=None, pinf=None):
+        arrs = [np.ascontiguousarray(a, float) for a in (sys.A, sys.Q, sys.C, sys.R, sys.X0, sys.D, sys.P0)]
+        if pinf is None:
+            pinf = np.ascontiguousarray(riccati(sys.A, sys.Q, sys.C, sys.R), float)
+        out = np.zeros(8)
+        beta = np.zeros(max(d - sys.d1, 1))
+        centre = np.zeros(p) if centre is None else centre.copy()
+        lv = lvbuf if lvbuf is not None else lvrec  # (a frozen run neither reads nor writes it)
+        status = f(N, p, n, d, sys.d1, y.ctypes.data, *(a.ctypes.data for a in arrs), pinf.ctypes.data,
+                   STEADY_TOL, FOLD_PIVOT, out.ctypes.data, beta.ctypes.data, None, None, lv.ctypes.data,
+                   centred.ctypes.data, centre.ctypes.data, mode, sched.ctypes.data, len(stats), stats.ctypes.data,
+                   None if astore is None else astore.ctypes.data)
+        return status, out, beta, centre, pinf
+
+    sched = np.zeros(3 + 2 * maxst, np.int_)
+    stats = np.zeros((maxst, SW))
+    astore = np.empty((N, n))
+    lvbuf = np.empty((N, p))
+    lvrec = lvbuf
+    status, out, beta, centre, pinf0 = run(sys0, 1, sched, stats, astore, lvbuf)
+    if status == -4:
+        return None
+    _raise_status(status, N, p, d)
     m = int(out[2])
-    return LogLik(-0.5 * ((m - d) * math.log(2 * math.pi) + out[0] + out[1]), m, d, float(out[1]), float(out[0]),
-                  innov, terms, int(out[3]), int(out[4]),
-                  beta[:d - sys.d1] + sys.D[:, sys.d1:].T @ centre, int(out[5]))
+    value = LogLik(-0.5 * ((m - d) * math.log(2 * math.pi) + out[0] + out[1]), m, d, float(out[1]),
+                   float(out[0]), None, None, int(out[3]), int(out[4]),
+                   beta[:d - sys0.d1] + sys0.D[:, sys0.d1:].T @ centre, int(out[5]))
+    nst = int(sched[2])
+    if nst == 0:
+        return Gradient(value, None, None)
+    spans = sched[3:3 + 2 * nst].reshape(nst, 2)
+    steady_samples = int(np.sum(spans[:, 1] - spans[:, 0]))
+    k = len(x)
+    runs = 2 * k + 2 * nst * (p + 2 * n) - 2 * n - (2 * (p + n) if out[6] == 1 else 0)
+    if not always and not _cheaper_than_differences(N, N - steady_samples, runs, against or k + 1):
+        return Gradient(value, None, None)
+
+    stats = stats[:nst].copy()
+    sched = sched[:3 + 2 * nst].copy()
+
+    def frozen(sys, st, pinf=None):
+        st = st.copy()
+        status, out, _, _, pinf = run(sys, 2, sched.copy(), st, centre=centre, pinf=pinf)
+        if status:
+            raise np.linalg.LinAlgError("frozen run failed")
+        return out, st[:nst, 1 + p + 2 * n:1 + p + 3 * n], pinf
+
+    # the frozen runs, on ``threads`` (the C loop releases the GIL): the parameters' steps and, for
+    # the quadratic sum's derivatives by each stretch's statistics, its statistics' (central
+    # differences, exact: it is quadratic in them; a unit in lv, one steady standard deviation in
+    # the state). Those also give the later stretches' starts by them: a stretch's statistics
+    # reach the next one's start through the fold of its excess and its end state.
+    sd = np.sqrt(np.clip(np.diag(pinf0), 1e-300, None))
+    m_ = p + 2 * n
+    cols = [(1 + j, 1.0) for j in range(p)] + [(1 + p + j, 1.0 / sd[j]) for j in range(n)] \
+        + [(1 + p + n + j, sd[j]) for j in range(n)]
+
+    def step_run(i, step):
+        if step == 0.0:
+            o, a, pi = frozen(sys0, stats, pinf0)
+            return o, a, _steady_matrices(sys0, pi)
+        xx = x.copy()
+        xx[i] += step
+        sy = system(xx)
+        o, a, pi = frozen(sy, stats)
+        return o, a, _steady_matrices(sy, pi)
+
+    def stat_run(s_, col, e):
+        st = stats.copy()
+        st[s_, col] += e
+        return frozen(sys0, st, pinf0)
+
+    stencil = []
+    for i in range(k):
+        lo, hi = bounds[i] if bounds is not None else (-np.inf, np.inf)
+        up = h[i] if x[i] + h[i] <= hi else 0.0
+        down = -h[i] if x[i] - h[i] >= lo else 0.0
+        if up == down:
+            return None
+        stencil.append((up, down))
+    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+    submit = pool.submit if pool else (lambda fn, *a: _Now(fn, *a))
+    try:
+        memo = {}
+        steps = [(_submit_once(memo, submit, step_run, i if u else -1, u), _submit_once(memo, submit, step_run, i if d else -1, d))
+                 for i, (u, d) in enumerate(stencil)]
+        # (the state at the record's end reaches nothing; the weights of a last stretch that ends
+        # the record come in closed form from the recorded run)
+        last = spans[-1, 1] == N and out[6] == 1
+        todo = [(s_, c, col, e) for s_ in range(nst) for c, (col, e) in enumerate(cols)
+                if not (spans[s_, 1] == N and (c >= p + n or last))]
+        stat_runs = [(s_, c, e, submit(stat_run, s_, col, e), submit(stat_run, s_, col, -e))
+                     for s_, c, col, e in todo]
+        w = np.zeros((nst, m_))
+        if last:
+            w[-1, :p + n] = stats[-1, 1 + p + 3 * n:1 + 2 * p + 4 * n]
+        reach = np.zeros((nst, m_, nst, n))  # d a_start[s'] / d stat[s, c]
+        for s_, c, e, fp, fm in stat_runs:
+            (op, ap, _), (om, am, _) = fp.result(), fm.result()
+            w[s_, c] = (op[1] - om[1]) / (2 * e)
+            reach[s_, c] = (ap - am) / (2 * e)
+        A0, AG0, Li0, H0, Phi0 = _steady_matrices(sys0, pinf0)
+        acc = np.zeros(p * p + 2 * p * n + n * n + 2 * n * p + n * n)
+        lam0 = np.zeros((nst, n))
+        H0c, Phi0c = (np.ascontiguousarray(a) for a in (H0, Phi0))
+        J = int(sched[1])
+        for s_ in range(nst - 1, -1, -1):  # the last stretch first: its start's weight goes to the earlier ones
+            wt = np.ascontiguousarray(w[s_] + np.einsum("ctn,tn->c", reach[s_, :, s_ + 1:], lam0[s_ + 1:]))
+            one = np.ascontiguousarray(np.concatenate([sched[:3], spans[s_]]))
+            part = np.zeros_like(acc)
+            status = adj(N, p, n, 1, one.ctypes.data, J, y.ctypes.data, centre.ctypes.data, astore.ctypes.data,
+                         lvbuf.ctypes.data, H0c.ctypes.data, Phi0c.ctypes.data, wt.ctypes.data, part.ctypes.data,
+                         lam0[s_:].ctypes.data)
+            if status:
+                return None
+            acc += part
+        sizes = [(p, p), (p, n), (n, n), (n, p), (n, p), (p, n), (n, n)]
+        Ms, o = [], 0
+        for r, c in sizes:
+            Ms.append(acc[o:o + r * c].reshape(r, c))
+            o += r * c
+        Mcy, Mca, Mla, Mly, Mll, Mz1, Mz2 = Ms
+        dlogdet = np.zeros(k)
+        dquad = np.zeros(k)
+        for i, ((up, down), (fu, fd)) in enumerate(zip(stencil, steps)):
+            (op, ap, mp), (om, am, mm_) = fu.result(), fd.result()
+            span = up - down
+            dA, dAG, dLi, dH, dPhi = ((a - b) / span for a, b in zip(mp, mm_))
+            dlogdet[i] = (op[0] - om[0]) / span
+            dquad[i] = ((op[1] - om[1]) / span + np.sum(Mcy * dLi) - np.sum(Mca * dH)
+                        + np.sum(Mla * (dA - AG0 @ dH)) + np.sum(Mly * (AG0 @ dLi)) + np.sum(Mll * dAG)
+                        + np.sum(Mz1 * dH) + np.sum(Mz2 * dPhi) + np.sum(lam0 * (ap - am)) / span)
+    except INVALID_SYSTEM:
+        return None
+    finally:
+        if pool:
+            pool.shutdown(wait=True, cancel_futures=True)
+    return Gradient(value, dlogdet, dquad)
+
+
+INVALID_SYSTEM = (ParameterError, np.linalg.LinAlgError, ValueError, FloatingPointError, OverflowError)
+"""What a system at a difference step raises where it is not valid (the model's own errors among
+them: see :func:`gradient`'s callers)."""
 
 
 def without_offsets(sys: Discrete) -> Discrete:

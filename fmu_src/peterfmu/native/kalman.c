@@ -37,6 +37,16 @@
  * offsets' posterior mean (d - d1); innov (N x p, may be NULL): each channel's innovation over its
  * own standard deviation, v_kc / sqrt(F_k,cc) (NaN where missing, and before the start is folded
  * in); terms (N, may be NULL): each sample's -1/2 (log det F_k + v_k' F_k^-1 v_k) (NaN likewise).
+ *
+ * The gradient's runs (peterfmu.kalman.gradient; innov and terms NULL, Pinf and lvbuf given):
+ * mode 1 records the schedule into sched ([sample of the fold, J, stretches, then each stretch's
+ * first and end sample]), each steady stretch's statistics into stats (a row of 1 + 2p + 4n: its
+ * sum of lv'lv, sum of lv (p), z (n, see flush_offsets), the state at its end and at its start (n
+ * each), and for a last stretch that ends the record the quadratic sum's derivatives by its sum of
+ * lv and z (p + n, see last_weights; out[6] = 1 then)), and each steady sample's predicted state
+ * into astore (N x n) and its lv into lvbuf. Mode 2 (frozen) follows sched and replaces each
+ * stretch by its statistics from stats (writing the state at its start); -4 where it cannot. maxst:
+ * the rows of stats. Mode 0: neither (sched, stats, astore may be NULL). out has 8 entries.
  */
 #include <limits.h>
 #include <math.h>
@@ -273,7 +283,8 @@ static int gsolve(double *M, double *B, int n, int c)
  * The columns are [lo, d) of Am (n x d), S (d x d), s (d); Am*, lE* hold the columns [base, d). work: 11 n^2 + 2 n c + n p + 2 n doubles. */
 static void flush_offsets(int n, int p, int d, int base, int lo, long k0, long ns, long J, const double *lvbuf,
                           const double *sumlv, const double *H, const double *Phi, const double *Amstar,
-                          const double *lEstar, double *Am, double *S, double *s, double *work)
+                          const double *lEstar, double *Am, double *S, double *s, double *work,
+                          const double *zin, double *zout)
 {
     int c = d - lo, cb = d - base, o = lo - base;  /* Am*, lE*: the columns [base, d) */
     if (ns <= 0 || c <= 0) return;
@@ -289,7 +300,8 @@ static void flush_offsets(int n, int p, int d, int base, int lo, long k0, long n
     /* z = sum_j Phi'^j H' lv_{k0+j}: r = H' lv_j + Phi' r from the last sample back; beyond J
      * samples |Phi^j| < 1e-20 (decay_length), so only the first J are stored and summed */
     memset(r, 0, sizeof(double) * n);
-    for (long j = (ns < J ? ns : J) - 1; j >= 0; j--) {
+    if (zin) memcpy(r, zin, sizeof(double) * n);   /* (the frozen runs of the gradient: z given) */
+    else for (long j = (ns < J ? ns : J) - 1; j >= 0; j--) {
         const double *lv = lvbuf + (size_t)(k0 + j) * p;
         for (int i = 0; i < n; i++) {  /* (HT: H', PhiT: Phi', rows contiguous) */
             double t = 0.0;
@@ -300,6 +312,7 @@ static void flush_offsets(int n, int p, int d, int base, int lo, long k0, long n
         }
         memcpy(r, r2, sizeof(double) * n);
     }
+    if (zout) memcpy(zout, r, sizeof(double) * n);
     for (int i = 0; i < c; i++) {
         double t = 0.0;
         for (int q = 0; q < p; q++) t += lEstar[q * cb + o + i] * sumlv[q];
@@ -451,12 +464,64 @@ static int complete_ahead(const double *y, int N, int p, long k, long need)
     return 1;
 }
 
+/* The quadratic sum's derivatives by the last stretch's statistics when it ends the record: after
+ * its flush only the folds of its augmented columns [lo, dd) are left (the excess [lo, wend) with
+ * its unit prior), together quad -= s' M^-1 s (M = S + the prior over those columns), so
+ * d quad / d s = -2 M^-1 s, and s = ... + lE*' sumlv + Delta' z gives w = (-2 lE* M^-1 s, -2 Delta
+ * M^-1 s) into wout (p + n). 0 if M is not positive definite (round-off only). work: c (c + 2). */
+static int last_weights(int n, int p, int dd, int base, int lo, int wend, const double *S, const double *s,
+                        const double *Delta, const double *lEstar, double *wout, double *work)
+{
+    int c = dd - lo, cb = dd - base, o = lo - base;
+    double *M = work, *g = M + (size_t)c * c;
+    for (int i = 0; i < c; i++) {
+        for (int j = 0; j < c; j++) M[i * c + j] = S[(size_t)(lo + i) * dd + lo + j] + (i == j && lo + i < wend ? 1.0 : 0.0);
+        g[i] = s[lo + i];
+    }
+    if (!gsolve(M, g, c, 1)) return 0;
+    for (int q = 0; q < p; q++) {
+        double t = 0.0;
+        for (int i = 0; i < c; i++) t += lEstar[q * cb + o + i] * g[i];
+        wout[q] = -2.0 * t;
+    }
+    for (int m = 0; m < n; m++) {
+        double t = 0.0;
+        for (int i = 0; i < c; i++) t += Delta[m * c + i] * g[i];
+        wout[p + m] = -2.0 * t;
+    }
+    return 1;
+}
+
+/* a steady stretch [k0, k) ends: in a record (mode 1) its end and sums are kept, the a at its end
+ * too; in both modes the next stretch's turn. 1 if there is no room for it. */
+static int end_stretch(int mode, int p, int n, long k, long k0, long *ist, long maxst, long *sched,
+                       double *stats, long SW, double *qs, double *cqs, const double *sumlv, const double *a)
+{
+    if (!mode) return 0;
+    if (*ist >= maxst) return 1;
+    if (mode == 1) {
+        double *st = stats + *ist * SW;
+        sched[4 + 2 * *ist] = k;
+        st[0] = *qs;
+        memcpy(st + 1, sumlv, sizeof(double) * p);
+        memset(st + 1 + p, 0, sizeof(double) * n);   /* z: set by the flush where there are columns */
+        memcpy(st + 1 + p + n, a, sizeof(double) * n);
+        *qs = 0.0;
+        *cqs = 0.0;
+    }
+    (void)k0;
+    (*ist)++;
+    return 0;
+}
+
 int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double *A, const double *Q,
               const double *C, const double *R, const double *X0, const double *D, const double *P0,
               const double *Pinf, double tol, double minpiv, double *out, double *beta_out, double *innov,
-              double *terms, double *lvbuf, const int *centred, double *centre)
+              double *terms, double *lvbuf, const int *centred, double *centre, int mode, long *sched,
+              long maxst, double *stats, double *astore)
 {
     if (p > 64 || d + n > 256 || d1 > d || n <= 0) return -1;
+    if (mode && (!sched || !stats || !lvbuf || !Pinf || innov || terms || (mode == 1 && !astore))) return -1;
     /* beta inside: [start (d1) | n slots for the excess w | offsets]: the columns [d1, d1 + n) carry
      * the state's excess over the steady covariance while a steady stretch runs (see the header) */
     int dd = d + n, base = d1, wend = d1 + n;
@@ -490,7 +555,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
      * their mean: log L is unchanged (it is invariant to y + X b), and the innovations with beta at
      * zero stay near the noise instead of carrying the offset, whose regression would cancel digits
      * of their sum (an offset of 100 noise sigmas: 1e-5 of log L lost) */
-    for (int j = 0; j < p; j++) {
+    for (int j = 0; j < p && mode != 2; j++) {  /* (a frozen run: the recorded run's centre, given) */
         double t = 0.0;
         long cnt = 0;
         if (centred && centred[j])
@@ -505,6 +570,16 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
     int lo = d1 > 0 ? 0 : wend;  /* first column of beta still augmented (the slots [lo, wend): the excess in use) */
     int steady = 0, have_inf = 0, have_off = 0, have_finf = 0, status = 0;
     double finf[64];
+    /* the gradient's records (mode 1) and frozen runs (mode 2): stretch ist of the steady phase runs
+     * over [sched[3 + 2 ist], sched[4 + 2 ist]); its stats: q (its sum of lv'lv), sumlv (p), z (n),
+     * a at its end (n), a at its start (n) */
+    const long SW = 1 + 2 * p + 4 * (long)n;
+    int have_last = 0;
+    double *dlast = mode == 1 ? malloc(sizeof(double) * (size_t)n * 64) : NULL;
+    if (mode == 1 && !dlast) { free(mem); return -1; }
+    long ist = 0, nsched = mode == 2 ? sched[2] : 0;
+    double qs = 0.0, cqs = 0.0;
+    if (mode == 2) Jdecay = sched[1] < 0 ? LONG_MAX : sched[1];
 
     for (int k = 0; k < N && !status; k++) {
         const double *yk = y + (size_t)k * p;
@@ -512,6 +587,20 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
         for (int j = 0; j < p; j++)
             if (isfinite(yk[j])) obs[m++] = j;
         int c = dd - lo;   /* augmented columns */
+        if (steady && m == p && mode == 2 && nseg == 0) {
+            /* a frozen run: the stretch's sums as recorded, its end state as recorded */
+            double *st = stats + ist * SW;
+            long ns = sched[4 + 2 * ist] - k;
+            memcpy(st + 1 + p + 2 * n, a, sizeof(double) * n);
+            kadd(&quad, &cquad, st[0]);
+            n_inf += ns;
+            n_obs += p * ns;
+            if (c > 0) memcpy(sumlv, st + 1, sizeof(double) * p);
+            memcpy(a, st + 1 + p + n, sizeof(double) * n);
+            nseg = ns;
+            k += (int)ns - 1;
+            continue;
+        }
         if (steady && m == p) {
             /* phase 3: v = y - C a, lv = Linf^-1 v, a = A a + AG lv */
             for (int j = 0; j < p; j++) {
@@ -525,6 +614,12 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             double q = 0.0;
             for (int j = 0; j < p; j++) q += lv[j] * lv[j];
             kadd(&quad, &cquad, q);
+            if (mode == 1) {
+                kadd(&qs, &cqs, q);
+                if (nseg == 0) memcpy(stats + ist * SW + 1 + p + 2 * n, a, sizeof(double) * n);
+                memcpy(astore + (size_t)k * n, a, sizeof(double) * n);
+                memcpy(lvbuf + (size_t)k * p, lv, sizeof(double) * p);
+            }
             n_inf++;             /* (log det Finf added once, n_inf times, at the end) */
             n_obs += p;
             if (terms) terms[k] = -0.5 * (ldinf + q);
@@ -544,8 +639,10 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             continue;
         }
         if (steady) {  /* a missing channel: the stretch's sums, the excess folded in, the covariance recursion */
+            if (end_stretch(mode, p, n, k, k0, &ist, maxst, sched, stats, SW, &qs, &cqs, sumlv, a)) { status = -4; break; }
             flush_offsets(n, p, dd, base, lo, k0, nseg, Jdecay, lvbuf, sumlv, Hc, Phi, Amstar, lEstar, Am, S, s,
-                          work2);
+                          work2, mode == 2 ? stats + (ist - 1) * SW + 1 + p : NULL,
+                          mode == 1 ? stats + (ist - 1) * SW + 1 + p : NULL);
             memset(sumlv, 0, sizeof(double) * p);
             nseg = 0;
             steady = 0;
@@ -654,11 +751,11 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                 for (int l = 0; l < n; l++) t += ti[l] * aj[l];
                 P[i * n + j] = P[j * n + i] = t + 0.5 * (Q[i * n + j] + Q[j * n + i]);
             }
-        if (lo == 0 && d1 > 0 && m > 0 && n_obs >= d && (k % 8 == 0)) {
-            if (fold(n, dd, 0, d1, dd, S, s, a, Am, P, &logdet, &quad, minpiv, work, NULL)) {
+        if (lo == 0 && d1 > 0 && m > 0 && n_obs >= d && (mode == 2 ? k == sched[0] : k % 8 == 0)) {
+            if (fold(n, dd, 0, d1, dd, S, s, a, Am, P, &logdet, &quad, mode == 2 ? 0.0 : minpiv, work, NULL)) {
                 lo = wend;
                 k_fold = k;
-            }
+            } else if (mode == 2) { status = -4; break; }
         }
         if ((lo > 0 || d1 == 0) && Pinf && m == p && (k % 4 == 0)) {
             /* what is left of the record times sum_c |C (P - Pinf) C'|_cc / Finf_cc: about what the
@@ -685,8 +782,9 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             }
             gap *= (double)(N - k);
             int close = 0, r_ex = 0;
-            if (excess && gap <= EXCESS_WORTH
-                && k + 1 < N && complete_ahead(y, N, p, k + 1, RUN_MIN)) {
+            int frozen_switch = mode == 2 && ist < nsched && k + 1 == sched[3 + 2 * ist];
+            if (excess && (mode == 2 ? frozen_switch : gap <= EXCESS_WORTH
+                           && k + 1 < N && complete_ahead(y, N, p, k + 1, RUN_MIN))) {
                 /* exact at any sample: P = Pinf + Ex, and the filter from P is the steady one with the
                  * predicted state offset by x ~ N(0, Ex) (Pinf is the Riccati map's fixed point),
                  * x = Ev w, w ~ N(0, I) carried in the slots. Ex >= 0 (the Riccati map is monotone and
@@ -708,6 +806,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                 }
                 if (bad) {
                     excess = 0;  /* (never seen: the bound tol on log L's change decides from here on) */
+                    if (mode) { status = -4; break; }  /* (the gradient's schedule assumes the excess) */
                 } else {
                     close = 1;
                     for (int i = wend - r_ex; i < wend; i++) {  /* fresh columns: no sums yet */
@@ -723,7 +822,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                     }
                     lo = wend - r_ex;
                 }
-            } else if (!excess) {
+            } else if (!excess && mode != 2) {
                 /* the steady gain alone, once what it changes in log L is below tol. (An elementwise
                  * test on P waits for directions the noise barely drives, whose P decays as 1/k, to
                  * reach their tiny steady value: never, in a record whose forcing is weak.) */
@@ -741,11 +840,15 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                         break;
                     }
                     have_off = 1;
-                    Jdecay = decay_length(n, Phi, work2);
+                    if (mode != 2) Jdecay = decay_length(n, Phi, work2);  /* (frozen: as recorded) */
                 }
                 steady = 1;
                 k0 = k + 1;
                 nseg = 0;
+                if (mode == 1) {
+                    if (ist >= maxst) { status = -4; break; }
+                    sched[3 + 2 * ist] = k0;
+                }
                 memset(sumlv, 0, sizeof(double) * p);
                 if (k_steady < 0) k_steady = k;
             }
@@ -753,9 +856,21 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
     }
     if (!status) {
         if (steady) {
+            if (end_stretch(mode, p, n, N, k0, &ist, maxst, sched, stats, SW, &qs, &cqs, sumlv, a)) status = -4;
+            int cl = dd - lo;
+            if (mode == 1 && !status && cl > 0 && nseg > 0 && cl <= 64) {  /* Delta before the flush moves Am */
+                for (int i = 0; i < n; i++)
+                    for (int j = 0; j < cl; j++)
+                        dlast[i * cl + j] = Am[(size_t)i * dd + lo + j] - Amstar[i * (dd - base) + lo - base + j];
+                have_last = 1;
+            }
             flush_offsets(n, p, dd, base, lo, k0, nseg, Jdecay, lvbuf, sumlv, Hc, Phi, Amstar, lEstar, Am, S, s,
-                          work2);
+                          work2, mode == 2 && !status ? stats + (ist - 1) * SW + 1 + p : NULL,
+                          mode == 1 && !status ? stats + (ist - 1) * SW + 1 + p : NULL);
             memcpy(P, Pinf, sizeof(double) * n * n);
+            if (have_last && !last_weights(n, p, dd, base, lo, wend, S, s, dlast, lEstar, stats + (ist - 1) * SW
+                                           + 1 + p + 3 * n, work))
+                have_last = 0;
         }
         if (lo >= base && lo < wend) {
             if (!fold_excess(n, dd, lo, wend, S, s, a, Am, P, &logdet, &quad, work)) status = -3;
@@ -776,6 +891,110 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
     out[3] = (double)k_fold;
     out[4] = (double)k_steady;
     out[5] = Jdecay == LONG_MAX ? -1.0 : (double)Jdecay;
+    out[6] = have_last;
+    free(dlast);
+    if (mode == 1 && !status) {
+        sched[0] = k_fold;
+        sched[1] = Jdecay == LONG_MAX ? -1 : Jdecay;
+        sched[2] = ist;
+    }
     free(mem);
     return status;
+}
+
+/* The reverse sweep of the gradient (peterfmu.kalman.gradient) over the steady stretches of a
+ * recorded run (pf_kalman, mode 1). A stretch's contribution to the quadratic sum is a function of
+ * its standardized innovations lv_k = Li (y_k - centre) - H a_k, a_{k+1} = A a_k + AG lv_k, through
+ *   T = sum lv_k' lv_k + ws' sum lv_k + wz' z + wa' a_end,   z = sum_{j < Jm} Phi'^j H' lv_{k0+j}
+ * (ws, wz, wa: the quadratic sum's derivatives by those statistics, from the frozen runs). The
+ * adjoint lambda_k = Phi' lambda_{k+1} - H' c_k (lambda_{k1} = wa, c_k = dT/dlv_k) turns the
+ * derivative of T by the steady matrices into sums over samples:
+ *   dT = <M_cy, dLi> - <M_ca, dH> + <M_la, dA - AG dH> + <M_ly, AG dLi> + <M_ll, dAG>
+ *        + <M_z1, dH> + <M_z2, dPhi> + lambda_k0' da_k0,
+ * M_cy = sum c y~', M_ca = sum c a', M_la = sum lambda_{k+1} a', M_ly = sum lambda_{k+1} y~',
+ * M_ll = sum lambda_{k+1} lv', M_z1 = sum_{j<Jm} lv u_j', M_z2 = sum_{j<Jm} r_{j+1} u_j' (u_j = Phi^j wz,
+ * r_j = H' lv_j + Phi' r_{j+1}: z's own dependence on H and Phi). acc: those seven in that order,
+ * summed over the stretches; lam0: lambda at each stretch's start. Returns 0, or -1 (no memory). */
+int pf_adjoint(int N, int p, int n, long nst, const long *sched, long J, const double *y, const double *centre,
+               const double *astore, const double *lvstore, const double *H, const double *Phi,
+               const double *w, double *acc, double *lam0)
+{
+    long nsmax = 0;
+    for (long s = 0; s < nst; s++) {
+        long ns = sched[4 + 2 * s] - sched[3 + 2 * s];
+        if (ns > nsmax) nsmax = ns;
+    }
+    long Jm_max = (J > 0 && J < nsmax) ? J : nsmax;
+    double *u = malloc(sizeof(double) * ((size_t)(Jm_max > 0 ? Jm_max : 1) * n + 6 * (size_t)n + 2 * (size_t)p));
+    if (!u) return -1;
+    double *lam = u + (size_t)(Jm_max > 0 ? Jm_max : 1) * n, *lam2 = lam + n, *r = lam2 + n, *r2 = r + n;
+    double *c = r2 + n, *yt = c + p, *tmp = yt + p;
+    double *Mcy = acc, *Mca = Mcy + p * p, *Mla = Mca + p * n, *Mly = Mla + n * n, *Mll = Mly + n * p;
+    double *Mz1 = Mll + n * p, *Mz2 = Mz1 + p * n;
+    memset(acc, 0, sizeof(double) * (size_t)(p * p + 2 * p * n + n * n + 2 * n * p + n * n));
+    (void)N;
+    (void)tmp;
+    for (long s = 0; s < nst; s++) {
+        long k0 = sched[3 + 2 * s], k1 = sched[4 + 2 * s], ns = k1 - k0;
+        long Jm = (J > 0 && J < ns) ? J : ns;
+        const double *ws = w + s * (p + 2 * (long)n), *wz = ws + p, *wa = wz + n;
+        /* u_j = Phi^j wz */
+        if (Jm > 0) memcpy(u, wz, sizeof(double) * n);
+        for (long j = 1; j < Jm; j++)
+            for (int i = 0; i < n; i++) {
+                double t = 0.0;
+                for (int l = 0; l < n; l++) t += Phi[i * n + l] * u[(size_t)(j - 1) * n + l];
+                u[(size_t)j * n + i] = t;
+            }
+        memcpy(lam, wa, sizeof(double) * n);
+        memset(r, 0, sizeof(double) * n);
+        for (long k = k1 - 1; k >= k0; k--) {
+            long j = k - k0;
+            const double *ak = astore + (size_t)k * n, *lv = lvstore + (size_t)k * p;
+            for (int q = 0; q < p; q++) {
+                yt[q] = y[(size_t)k * p + q] - centre[q];
+                double t = 2.0 * lv[q] + ws[q];
+                if (j < Jm)
+                    for (int l = 0; l < n; l++) t += H[q * n + l] * u[(size_t)j * n + l];
+                c[q] = t;
+            }
+            for (int q = 0; q < p; q++) {
+                for (int q2 = 0; q2 < p; q2++) Mcy[q * p + q2] += c[q] * yt[q2];
+                for (int l = 0; l < n; l++) Mca[q * n + l] += c[q] * ak[l];
+            }
+            for (int i = 0; i < n; i++) {
+                double li = lam[i];
+                if (li == 0.0) continue;
+                for (int l = 0; l < n; l++) Mla[i * n + l] += li * ak[l];
+                for (int q = 0; q < p; q++) {
+                    Mly[i * p + q] += li * yt[q];
+                    Mll[i * p + q] += li * lv[q];
+                }
+            }
+            if (j < Jm) {
+                const double *uj = u + (size_t)j * n;
+                for (int q = 0; q < p; q++)
+                    for (int l = 0; l < n; l++) Mz1[q * n + l] += lv[q] * uj[l];
+                for (int i = 0; i < n; i++)
+                    for (int l = 0; l < n; l++) Mz2[i * n + l] += r[i] * uj[l];
+                for (int i = 0; i < n; i++) {
+                    double t = 0.0;
+                    for (int q = 0; q < p; q++) t += H[q * n + i] * lv[q];
+                    for (int l = 0; l < n; l++) t += Phi[l * n + i] * r[l];
+                    r2[i] = t;
+                }
+                memcpy(r, r2, sizeof(double) * n);
+            }
+            for (int i = 0; i < n; i++) {
+                double t = 0.0;
+                for (int l = 0; l < n; l++) t += Phi[l * n + i] * lam[l];
+                for (int q = 0; q < p; q++) t -= H[q * n + i] * c[q];
+                lam2[i] = t;
+            }
+            memcpy(lam, lam2, sizeof(double) * n);
+        }
+        memcpy(lam0 + s * n, lam, sizeof(double) * n);
+    }
+    free(u);
+    return 0;
 }
