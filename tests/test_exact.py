@@ -333,22 +333,3 @@ def test_a_noise_fit_of_a_model_lacking_the_doublet_keeps_the_better_of_its_star
     alone = [pb.fit(levels=st).loglike for st in pb.noise_start((), {}, every=True)]
     assert max(alone) - min(alone) > 1e3  # (the claim's premise: the starts lead to different optima)
     assert pb.fit().loglike >= max(alone) - 1e-6
-
-
-def test_the_observed_information_from_adjoint_gradients_equals_that_from_values():
-    """The covariance of a joint fit (anisotropy and noise, 1 h at 4 Hz, 12 parameters) by central
-    differences of the adjoint gradient (2 k gradients) equals the one by central differences of log L
-    (2 k^2 evaluations): sigmas to 1e-3, correlations to 1e-3 (seen: 1e-4, the differences' own
-    truncation at steps of half a standard error)."""
-    m = record(("swing_anisotropy",), {"aniso_eps": 0.01, "aniso_alpha": -0.4}, duration=3600.0, fs=4.0, seed=61)
-    eff, start = ("swing_anisotropy",), {"aniso_eps": 0.012, "aniso_alpha": -0.35}
-    pb = Problem(m, "single")
-    f = pb.fit(eff, ("aniso_eps", "aniso_alpha"), start, pb.noise_start(eff, start))
-    n0 = pb.gradients
-    adj = pb.covariance(f, sandwich=False)
-    assert pb.gradients - n0 == 2 * len(adj.names)
-    pb._hessian_of_gradients = lambda *a, **k: None
-    val = pb.covariance(f, sandwich=False)
-    s1, s2 = np.sqrt(np.diag(adj.observed)), np.sqrt(np.diag(val.observed))
-    np.testing.assert_allclose(s1, s2, rtol=1e-3)
-    np.testing.assert_allclose(adj.observed / np.outer(s1, s1), val.observed / np.outer(s2, s2), atol=1e-3)

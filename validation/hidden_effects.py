@@ -22,7 +22,8 @@ RING = {"theta_start": 1e-5, "eta_start": -5e-6, "phi_start": 1e-4}
 
 
 def cases(model: str) -> dict:
-    """name: (effects, hidden values, what must be selected first, parameters checked). What must
+    """name: (effects, hidden values, what must be selected first, parameters checked; the start is
+    the TM's ringing, RING, and the values may add to it). What must
     be selected: a set of names all of which make the first steps, or for a re-estimate any one of
     the parameters that set the same line (kappa_t and I33 set the torsion alike)."""
     v = Values(model, {}).values
@@ -38,7 +39,11 @@ def cases(model: str) -> dict:
                              {"swing_anisotropy", "lever_coupling"}, ("aniso_eps", "lever_kx")),
     }
     if model == "double":
-        out["a_kappa_t"] = ((), {"a_kappa_t": 1.2 * v["a_kappa_t"]}, ("a_kappa_t",), ())
+        out["a_kappa_t"] = ((), {"a_kappa_t": 1.2 * v["a_kappa_t"]}, ("a_kappa_t",), ("a_kappa_t",))
+        # (the upper torsion rings only if the crossbar was turned too: from the TM's ringing alone
+        # and the forces on the TM its line holds little of the upper fibre)
+        out["a_kappa_t+crossbar_ringing"] = ((), {"a_kappa_t": 1.2 * v["a_kappa_t"], "a_phi_start": 1e-4},
+                                             ("a_kappa_t",), ("a_kappa_t",))
     return out
 
 

@@ -283,7 +283,6 @@ class Problem:
         self.reference = f"sensor_{self.channels[0]}"
         self.threads = threads or max(1, min(len(os.sched_getaffinity(0)), 8))
         self.evaluations = 0
-        self.gradients = 0
         self._spectra = None
         self.segment_s = segment_s
         if segment_s is not None and not (segment_s >= 0 and math.isfinite(segment_s)):
@@ -628,10 +627,7 @@ class Problem:
             lo, hi = bounds[i]
             if x[i] - h[i] < lo or x[i] + h[i] > hi:
                 held[i] = True
-        H = self._hessian_of_gradients(fit, x, h, bounds, held)
-        if H is None:
-            H = self._hessian_of_values(f, f0, x, h)
-        info = -H
+        info = -self._hessian_of_values(f, f0, x, h)
         free = ~held & np.isfinite(np.diag(info)) & (np.diag(info) > 0)
         cov = np.full((k, k), np.nan)
         unconstrained = []
@@ -712,46 +708,6 @@ class Problem:
         for i in range(k):
             for j in range(i + 1, k):
                 H[i, j] = H[j, i] = float(np.mean(quads[(i, j)])) if (i, j) in quads else np.nan
-        return H
-
-    def _hessian_of_gradients(self, fit, x, h, bounds, held):
-        """log L's Hessian by central differences of its adjoint gradient (2 k gradients, about 6 k
-        evaluations, instead of 2 k^2), symmetrized; the rows of ``held`` parameters from the
-        others' columns. None where a gradient is not to be had (then :meth:`_hessian_of_values`)."""
-        k = len(x)
-        nf = len(fit.names)
-
-        def system(xx):
-            p = {**fit.parameters, **dict(zip(fit.names, xx[:nf]))}
-            lv = {n: math.exp(u) for n, u in zip(self.level_names, xx[nf:])}
-            return self.system(fit.effects, p, lv)
-
-        cols = np.full((k, k), np.nan)
-        for i in range(k):
-            if held[i]:
-                continue
-            g = []
-            for s in (+1, -1):
-                xx = x.copy()
-                xx[i] += s * h[i]
-                if any(not (lo <= v <= hi) for v, (lo, hi) in zip(xx, bounds)):
-                    return None
-                try:
-                    r = kalman.gradient(self.y, system, xx, 1e-3 * h, bounds, threads=self.threads,
-                                        against=k)  # (differences of values: k per gradient)
-                except INVALID:
-                    return None
-                if r is None or r.logdet is None:
-                    return None
-                self.evaluations += 1
-                self.gradients += 1
-                g.append(r.scaled(1.0))
-            cols[:, i] = (g[0] - g[1]) / (2 * h[i])
-        H = cols.copy()  # (cols[r, c]: the derivative of the gradient's r-th component by x_c)
-        both = np.isfinite(cols) & np.isfinite(cols.T)
-        H[both] = 0.5 * (cols + cols.T)[both]
-        mirror = ~np.isfinite(cols) & np.isfinite(cols.T)
-        H[mirror] = cols.T[mirror]
         return H
 
     def _map(self, f, points):
