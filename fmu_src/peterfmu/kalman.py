@@ -476,22 +476,39 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
     y = np.ascontiguousarray(y, float)
     N, p = y.shape
     n, d = sys.X0.shape
-    arrs = [np.ascontiguousarray(a, float) for a in (sys.A, sys.Q, sys.C, sys.R, sys.X0, sys.D, sys.P0)]
     pinf = np.ascontiguousarray(riccati(sys.A, sys.Q, sys.C, sys.R), float) if steady else None
-    out = np.zeros(8)
-    beta = np.zeros(max(d - sys.d1, 1))
     innov = np.empty((N, p)) if keep else None
     terms = np.empty(N) if keep else None
     lvbuf = np.empty((N, p)) if steady else None  # the steady stretches' innovations (the augmented columns' sums)
-    centred = constant_channels(sys).astype(np.intc)
-    centre = np.zeros(p)
-    status = f(N, p, n, d, sys.d1, y.ctypes.data, *(a.ctypes.data for a in arrs),
-               None if pinf is None else pinf.ctypes.data, STEADY_TOL, FOLD_PIVOT, out.ctypes.data,
-               beta.ctypes.data, None if innov is None else innov.ctypes.data,
-               None if terms is None else terms.ctypes.data, None if lvbuf is None else lvbuf.ctypes.data,
-               centred.ctypes.data, centre.ctypes.data, 0, None, 0, None, None)
+    status, out, beta, centre = _call(f, y, sys, pinf, lvbuf, constant_channels(sys).astype(np.intc),
+                                      innov=innov, terms=terms)
     _raise_status(status, N, p, d)
-    m = int(out[2])
+    return _loglik(out, sys, beta, centre, innov, terms)
+
+
+def _call(f, y, sys: Discrete, pinf, lvbuf, centred, innov=None, terms=None, mode=0, sched=None, stats=None,
+          astore=None, centre=None):
+    """One run of the C loop ``f`` (``pf_kalman``): (status, out, beta, centre); ``centre`` given
+    (a frozen run's, mode 2) or computed."""
+    N, p = y.shape
+    n, d = sys.X0.shape
+    arrs = [np.ascontiguousarray(a, float) for a in (sys.A, sys.Q, sys.C, sys.R, sys.X0, sys.D, sys.P0)]
+    out = np.zeros(8)
+    beta = np.zeros(max(d - sys.d1, 1))
+    centre = np.zeros(p) if centre is None else centre.copy()
+
+    def ptr(a):
+        return None if a is None else a.ctypes.data
+
+    status = f(N, p, n, d, sys.d1, y.ctypes.data, *(a.ctypes.data for a in arrs), ptr(pinf), STEADY_TOL, FOLD_PIVOT,
+               out.ctypes.data, beta.ctypes.data, ptr(innov), ptr(terms), ptr(lvbuf), centred.ctypes.data,
+               centre.ctypes.data, mode, ptr(sched), 0 if stats is None else len(stats), ptr(stats), ptr(astore))
+    return status, out, beta, centre
+
+
+def _loglik(out, sys: Discrete, beta, centre, innov=None, terms=None) -> "LogLik":
+    """The :class:`LogLik` of a C run's outputs."""
+    m, d = int(out[2]), sys.X0.shape[1]
     return LogLik(-0.5 * ((m - d) * math.log(2 * math.pi) + out[0] + out[1]), m, d, float(out[1]), float(out[0]),
                   innov, terms, int(out[3]), int(out[4]),
                   beta[:d - sys.d1] + sys.D[:, sys.d1:].T @ centre, int(out[5]))
@@ -537,8 +554,8 @@ class Gradient:
 
 
 def _cheaper_than_differences(N, nonsteady, runs, evaluations):
-    """Whether :func:`gradient` costs less than ``evaluations`` of log L, counted in steady samples: a non-steady sample (covariance recursion, augmented columns) costs
-    about eight, a call about 500 (the Riccati solution, the model's assembly); the gradient is a
+    """Whether :func:`gradient` costs less than ``evaluations`` of log L, counted in steady samples:
+    a non-steady sample (covariance recursion, augmented columns) costs about eight, a call about 500 (the Riccati solution, the model's assembly); the gradient is a
     recorded run, the reverse sweep (about two runs) and ``runs`` frozen runs over the non-steady
     samples. (A record with many gaps has many stretches, each with statistics to differentiate by.)"""
     grad = 3 * N + runs * (8 * nonsteady + 500)
@@ -628,33 +645,17 @@ def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 
     SW = 1 + 2 * p + 4 * n  # q, sumlv, z, a at the end, a at the start, the last stretch's weights
     centred = constant_channels(sys0).astype(np.intc)
 
-    def run(sys, mode, sched, stats, astore=None, lvbuf=None, centre=None, pinf=None):
-        arrs = [np.ascontiguousarray(a, float) for a in (sys.A, sys.Q, sys.C, sys.R, sys.X0, sys.D, sys.P0)]
-        if pinf is None:
-            pinf = np.ascontiguousarray(riccati(sys.A, sys.Q, sys.C, sys.R), float)
-        out = np.zeros(8)
-        beta = np.zeros(max(d - sys.d1, 1))
-        centre = np.zeros(p) if centre is None else centre.copy()
-        lv = lvbuf if lvbuf is not None else lvrec  # (a frozen run neither reads nor writes it)
-        status = f(N, p, n, d, sys.d1, y.ctypes.data, *(a.ctypes.data for a in arrs), pinf.ctypes.data,
-                   STEADY_TOL, FOLD_PIVOT, out.ctypes.data, beta.ctypes.data, None, None, lv.ctypes.data,
-                   centred.ctypes.data, centre.ctypes.data, mode, sched.ctypes.data, len(stats), stats.ctypes.data,
-                   None if astore is None else astore.ctypes.data)
-        return status, out, beta, centre, pinf
-
     sched = np.zeros(3 + 2 * maxst, np.int_)
     stats = np.zeros((maxst, SW))
     astore = np.empty((N, n))
-    lvbuf = np.empty((N, p))
-    lvrec = lvbuf
-    status, out, beta, centre, pinf0 = run(sys0, 1, sched, stats, astore, lvbuf)
+    lvbuf = np.empty((N, p))  # (the recorded run's; a frozen run neither reads nor writes it)
+    pinf0 = np.ascontiguousarray(riccati(sys0.A, sys0.Q, sys0.C, sys0.R), float)
+    status, out, beta, centre = _call(f, y, sys0, pinf0, lvbuf, centred, mode=1, sched=sched, stats=stats,
+                                      astore=astore)
     if status == -4:
         return None
     _raise_status(status, N, p, d)
-    m = int(out[2])
-    value = LogLik(-0.5 * ((m - d) * math.log(2 * math.pi) + out[0] + out[1]), m, d, float(out[1]),
-                   float(out[0]), None, None, int(out[3]), int(out[4]),
-                   beta[:d - sys0.d1] + sys0.D[:, sys0.d1:].T @ centre, int(out[5]))
+    value = _loglik(out, sys0, beta, centre)
     nst = int(sched[2])
     if nst == 0:
         return Gradient(value, None, None)
@@ -670,7 +671,10 @@ def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 
 
     def frozen(sys, st, pinf=None):
         st = st.copy()
-        status, out, _, _, pinf = run(sys, 2, sched.copy(), st, centre=centre, pinf=pinf)
+        if pinf is None:
+            pinf = np.ascontiguousarray(riccati(sys.A, sys.Q, sys.C, sys.R), float)
+        status, out, _, _ = _call(f, y, sys, pinf, lvbuf, centred, mode=2, sched=sched.copy(), stats=st,
+                                  centre=centre)
         if status:
             raise np.linalg.LinAlgError("frozen run failed")
         return out, st[:nst, 1 + p + 2 * n:1 + p + 3 * n], pinf
@@ -729,7 +733,7 @@ def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 
             (op, ap, _), (om, am, _) = fp.result(), fm.result()
             w[s_, c] = (op[1] - om[1]) / (2 * e)
             reach[s_, c] = (ap - am) / (2 * e)
-        A0, AG0, Li0, H0, Phi0 = _steady_matrices(sys0, pinf0)
+        _, AG0, _, H0, Phi0 = _steady_matrices(sys0, pinf0)
         acc = np.zeros(p * p + 2 * p * n + n * n + 2 * n * p + n * n)
         lam0 = np.zeros((nst, n))
         H0c, Phi0c = (np.ascontiguousarray(a) for a in (H0, Phi0))

@@ -494,7 +494,7 @@ static int last_weights(int n, int p, int dd, int base, int lo, int wend, const 
 
 /* a steady stretch [k0, k) ends: in a record (mode 1) its end and sums are kept, the a at its end
  * too; in both modes the next stretch's turn. 1 if there is no room for it. */
-static int end_stretch(int mode, int p, int n, long k, long k0, long *ist, long maxst, long *sched,
+static int end_stretch(int mode, int p, int n, long k, long *ist, long maxst, long *sched,
                        double *stats, long SW, double *qs, double *cqs, const double *sumlv, const double *a)
 {
     if (!mode) return 0;
@@ -509,7 +509,6 @@ static int end_stretch(int mode, int p, int n, long k, long k0, long *ist, long 
         *qs = 0.0;
         *cqs = 0.0;
     }
-    (void)k0;
     (*ist)++;
     return 0;
 }
@@ -639,7 +638,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             continue;
         }
         if (steady) {  /* a missing channel: the stretch's sums, the excess folded in, the covariance recursion */
-            if (end_stretch(mode, p, n, k, k0, &ist, maxst, sched, stats, SW, &qs, &cqs, sumlv, a)) { status = -4; break; }
+            if (end_stretch(mode, p, n, k, &ist, maxst, sched, stats, SW, &qs, &cqs, sumlv, a)) { status = -4; break; }
             flush_offsets(n, p, dd, base, lo, k0, nseg, Jdecay, lvbuf, sumlv, Hc, Phi, Amstar, lEstar, Am, S, s,
                           work2, mode == 2 ? stats + (ist - 1) * SW + 1 + p : NULL,
                           mode == 1 ? stats + (ist - 1) * SW + 1 + p : NULL);
@@ -856,7 +855,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
     }
     if (!status) {
         if (steady) {
-            if (end_stretch(mode, p, n, N, k0, &ist, maxst, sched, stats, SW, &qs, &cqs, sumlv, a)) status = -4;
+            if (end_stretch(mode, p, n, N, &ist, maxst, sched, stats, SW, &qs, &cqs, sumlv, a)) status = -4;
             int cl = dd - lo;
             if (mode == 1 && !status && cl > 0 && nseg > 0 && cl <= 64) {  /* Delta before the flush moves Am */
                 for (int i = 0; i < n; i++)
@@ -928,12 +927,11 @@ int pf_adjoint(int N, int p, int n, long nst, const long *sched, long J, const d
     double *u = malloc(sizeof(double) * ((size_t)(Jm_max > 0 ? Jm_max : 1) * n + 6 * (size_t)n + 2 * (size_t)p));
     if (!u) return -1;
     double *lam = u + (size_t)(Jm_max > 0 ? Jm_max : 1) * n, *lam2 = lam + n, *r = lam2 + n, *r2 = r + n;
-    double *c = r2 + n, *yt = c + p, *tmp = yt + p;
+    double *c = r2 + n, *yt = c + p;
     double *Mcy = acc, *Mca = Mcy + p * p, *Mla = Mca + p * n, *Mly = Mla + n * n, *Mll = Mly + n * p;
     double *Mz1 = Mll + n * p, *Mz2 = Mz1 + p * n;
     memset(acc, 0, sizeof(double) * (size_t)(p * p + 2 * p * n + n * n + 2 * n * p + n * n));
     (void)N;
-    (void)tmp;
     for (long s = 0; s < nst; s++) {
         long k0 = sched[3 + 2 * s], k1 = sched[4 + 2 * s], ns = k1 - k0;
         long Jm = (J > 0 && J < ns) ? J : ns;
