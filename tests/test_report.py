@@ -19,7 +19,7 @@ from scipy.linalg import solve_discrete_lyapunov
 from peterfmu import kalman
 from peterfmu.cli import main
 from peterfmu.diagnose import diagnose
-from peterfmu.document import Figure, Heatmap, Table, _cell
+from peterfmu.document import Document, Figure, Heatmap, Panel, Table, Trace, _cell
 from peterfmu.effects import resolve
 from peterfmu.exact import ExactFit, Problem
 from peterfmu.parameters import ParameterError
@@ -109,6 +109,24 @@ def test_markdown_and_html_are_renderings_of_one_description(diagnosed, tmp_path
     assert "| aniso_eps | 1.000 |" in md and f'"labels":{json.dumps(heat.labels)}' in page
     assert not re.search(r"<(script|link|img)[^>]+(src|href)=", page)  # nothing loaded: Plotly.js is inlined
     assert "http" not in page[page.index("</head>"):]
+
+
+def test_the_pages_figure_data_is_the_description_even_with_a_closing_script_tag_in_a_name(tmp_path):
+    """The page's JSON data block holds every trace of the description (names exact, values to
+    DIGITS significant digits, relative 1e-3), and a name holding '</script>' cannot end the block."""
+    name = "model: </script><b>+ x"
+    y = np.array([1.0, 2.5e-13, np.nan, 3.14159e7])
+    fig = Figure("f", "t", [Panel("p", [Trace(name, np.arange(4.0), y), Trace("record", ("g", np.arange(4)), y)])],
+                 grids={"g": (np.float64(0.5), np.float64(0.25))})
+    Document("d", [fig]).write(tmp_path)
+    page = (tmp_path / "index.html").read_text()
+    block = re.search(r'<script type="application/json" id="peterfmu-figures">(.*?)</script>', page, re.S).group(1)
+    data = json.loads(block)
+    traces = data[0]["panels"][0]["traces"]
+    assert [t["name"] for t in traces] == [name, "record"] and data[0]["xs"] == {"g": [0.5, 0.25]}
+    got = np.array([np.nan if v is None else v for v in traces[0]["y"]])
+    np.testing.assert_allclose(got, y, rtol=1e-3)
+    assert traces[1]["x"] == {"grid": "g", "k": [0, 1, 2, 3]}
 
 
 def test_report_folder_that_is_a_file_is_refused_before_any_work(tmp_path, capsys):

@@ -2,10 +2,12 @@
 
 A :class:`Document` is a list of blocks (headings, text, tables, figures, heat maps, images, step
 toggles). :meth:`Document.write` renders it into a folder as ``report.md`` (figures drawn with
-matplotlib) and ``index.html``: interactive plots drawn by Plotly.js, whose JavaScript is inlined
-from the ``plotly`` package, so the page needs no network when it is viewed. Plotly.js is chosen
-for what these reports need out of the box: log and linear axes with box zoom, legend toggles,
-hover values, heat maps, one inlinable file, and a long-maintained release line.
+matplotlib) and ``index.html``: interactive plots drawn by Plotly.js, whose cartesian bundle
+(``js/plotly-cartesian.min.js``, MIT licence, shipped with the package) is inlined, so the page needs
+no network when it is viewed. Plotly.js is chosen for what these reports need out of the box: log
+and linear axes with box zoom, legend toggles, hover values, heat maps, one inlinable file, and a
+long-maintained release line; its cartesian bundle holds all of that at a third of the full
+bundle's size and start-up time. The figures' data sit in a JSON block read by ``JSON.parse``.
 
 Spectra are written as the indices of their DFT bins on the figure's frequency grid, values with
 :data:`DIGITS` significant digits.
@@ -20,6 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+PLOTLY_JS = Path(__file__).parent / "js" / "plotly-cartesian.min.js"
+"""Plotly.js's cartesian bundle (scatter, heat map and the other 2-D traces), inlined into every page."""
 
 DIGITS = 4
 """Significant digits of the y values written into the page (x values: 7, or grid indices)."""
@@ -175,7 +180,6 @@ class Document:
     # -- HTML ------------------------------------------------------------------------------
     def html(self) -> str:
         """The self-contained page."""
-        from plotly.offline import get_plotlyjs
         body, figs = [], []
         for b in self.blocks:
             if isinstance(b, Heading):
@@ -206,11 +210,13 @@ class Document:
                 data = base64.b64encode(b.path.read_bytes()).decode()
                 body.append(f'<h3>{html.escape(b.title)}</h3><img alt="{html.escape(b.title)}" '
                             f'src="data:image/png;base64,{data}">')
+        data = f"[{','.join(figs)}]".replace("</", "<\\/")   # JSON's escape of '/' keeps </script> out
         return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
                 f"<title>{html.escape(self.title)}</title><style>{_CSS}</style>"
-                f"<script>{get_plotlyjs()}</script></head><body>\n<h1>{html.escape(self.title)}</h1>\n"
-                + "\n".join(body) + f"\n<script>const FIGURES = [{','.join(figs)}];\n{_JS}</script>"
-                "</body></html>\n")
+                f"<script>{PLOTLY_JS.read_text(encoding='utf-8')}</script></head><body>\n"
+                f"<h1>{html.escape(self.title)}</h1>\n" + "\n".join(body)
+                + f'\n<script type="application/json" id="peterfmu-figures">{data}</script>'
+                f"\n<script>{_JS}</script></body></html>\n")
 
     def write(self, out_dir) -> Path:
         """``out_dir/report.md`` (with its PNGs) and ``out_dir/index.html``; returns the Markdown's path."""
@@ -272,7 +278,7 @@ def _x(f: Figure, x):
 
 
 def _fig_json(f: Figure) -> str:
-    xs = "{" + ",".join(f"{json.dumps(k)}:[{v[0]!r},{v[1]!r}]" for k, v in f.grids.items()) + "}"
+    xs = "{" + ",".join(f"{json.dumps(k)}:{json.dumps([float(v[0]), float(v[1])])}" for k, v in f.grids.items()) + "}"
     panels = []
     for i, p in enumerate(f.panels):
         traces = []
@@ -332,6 +338,7 @@ pre{background:#f6f6f6;padding:.6em;overflow-x:auto;font-size:.85em}.plot{height
 .toggles label{margin-right:1em}img{max-width:100%}"""
 
 _JS = r"""
+const FIGURES = JSON.parse(document.getElementById('peterfmu-figures').textContent);
 const STYLE = {line: ['lines', 'solid'], dash: ['lines', 'dash'], dot: ['lines', 'dot'],
                markers: ['markers', 'solid'], 'lines+markers': ['lines+markers', 'solid']};
 function shown(group) {

@@ -4,7 +4,8 @@ Each report is one :class:`peterfmu.document.Document`, written as ``report.md``
 the interactive ``index.html``. Its spectra are shown on a display grid: every bin within a band
 about each record line and each model mode (:data:`KEEP_BINS` bins or :data:`KEEP_FWHM` line
 widths either side, whichever is wider), elsewhere the power averaged over cells of
-1/:data:`PER_DECADE` of a decade (finer than a pixel of the page's plots).
+1/:data:`PER_DECADE` of a decade, each drawn as its lowest and highest bin (a plot of the page is
+about 1100 pixels wide: over five decades a cell is about one pixel column).
 """
 from __future__ import annotations
 
@@ -15,8 +16,9 @@ import numpy as np
 from . import kalman
 from .document import Code, Document, Figure, Heading, Heatmap, Panel, Table, Text, Toggles, Trace, _md_table, _cell
 
-PER_DECADE = 500
-"""Display cells per decade of frequency away from the lines."""
+PER_DECADE = 250
+"""Display cells per decade of frequency away from the lines (about one per pixel column; finer
+cells only add points that land on the same pixels and slow the page)."""
 KEEP_BINS = 20
 KEEP_FWHM = 5.0
 
