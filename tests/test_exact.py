@@ -134,6 +134,24 @@ def test_a_hidden_effect_is_named_first_fitted_within_3_sigma_and_the_error_fall
     assert d.baseline.error > 1.1 * d.selected[-1].error
 
 
+def test_sensor_levels_stay_above_the_floor_where_log_l_keeps_its_exact_noise_scaling():
+    """A model lacking the record's damping drives the y sensor level towards zero (y read exactly,
+    the swing's width put into forcing: here 1e-3 of the x channel's level). The search stops
+    at SENSOR_FLOOR (1e-6 of the channel's spread per sample): every sensor level's range starts
+    there, the fitted levels are at or above it (within the common scale applied after the search,
+    a factor 0.5-2), and at that optimum log L scales with a common noise factor as it must
+    (LogLik.scaled, to 1e-9 of the quadratic sum; round-off below the floor broke that by 1e-5)."""
+    pb = Problem(record(("damping",), {"loss_swing": 1 / 300}, duration=7200.0, seed=400))
+    for c in pb.channels:
+        lo, _ = pb.level_bounds(f"sensor_{c}", math.log(1e3 * pb.sensor_floor(c)))
+        assert lo == pytest.approx(math.log(pb.sensor_floor(c)), abs=1e-12)
+    f = pb.fit()
+    assert min(f.levels[f"sensor_{c}"] / pb.sensor_floor(c) for c in pb.channels) > 0.5
+    r = pb.evaluate((), f.parameters, f.levels)
+    r4 = pb.evaluate((), f.parameters, {k: 2 * v for k, v in f.levels.items()})
+    assert abs(r4.value - r.scaled(4.0)) < 1e-9 * abs(r.quadratic)
+
+
 def test_two_effects_hidden_together_are_both_found():
     """Swing anisotropy and lever coupling together (2 h at 2 Hz): both selected, the error about 1."""
     d = diagnose(record(("swing_anisotropy", "lever_coupling"),

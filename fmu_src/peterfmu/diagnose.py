@@ -6,7 +6,9 @@
    nominal parameter, :mod:`peterfmu.candidates`): its score statistic at the current model, then a
    fit of its own parameters with the noise held (from its defaults and, where its parameters move
    lines, from starts that put the model's modes on the record's lines); the best few of those
-   (:data:`FULL_FITS`) are fitted again with every noise level free.
+   (:data:`FULL_FITS`) are fitted again with every noise level free, and so is the candidate that
+   gains most with the noise held at the record's spectral levels for the current model (where no
+   level has been bent to make up for a missing effect), where that gain passes its threshold.
 3. Forward selection: the candidate with the largest likelihood ratio ``LR = 2 (l_new - l_old)`` of
    the full fits is added while LR exceeds the chi-square quantile of its number of parameters at
    ``p = ALPHA / (number of candidates)`` (Bonferroni over the candidates tried in a step).
@@ -221,26 +223,46 @@ def _merge(a, b):
     return tuple(dict.fromkeys(tuple(a) + tuple(b)))
 
 
-def _try(c, pb, current, say):
-    """The candidate ``c`` on top of ``current``: (score, fit with the noise held) or (nan, None)."""
+def _held_fit(pb, effects, names, fixed, starts, levels):
+    """The best fit of ``names`` from ``starts`` with the noise held at ``levels``, or None."""
+    best = None
+    for st in starts:
+        try:
+            f = pb.fit(effects, names, params={**fixed, **st}, levels=levels, free_noise=False)
+        except FitError:
+            continue
+        if best is None or f.loglike > best.loglike:
+            best = f
+    return best
+
+
+def _try(c, pb, current, spectral, say):
+    """The candidate ``c`` on top of ``current``: (score, fit with the noise held at the current
+    levels, LR with the noise held at the record's spectral levels ``spectral`` = (levels, the
+    current model's log L there)) or (nan, None, nan)."""
     effects = _merge(current.effects, c.effects)
     fixed = dict(current.parameters)
     try:
         starts = pb.starts(effects, c.fit, fixed)
-        v0 = starts[0]
-        score = score_statistic(pb, effects, c.fit, {**fixed, **v0}, current.levels)
-        best = None
-        for st in starts:
-            try:
-                f = pb.fit(effects, c.fit, params={**fixed, **st}, levels=current.levels, free_noise=False)
-            except FitError:
-                continue
-            if best is None or f.loglike > best.loglike:
-                best = f
-        return score, best
+        score = score_statistic(pb, effects, c.fit, {**fixed, **starts[0]}, current.levels)
+        best = _held_fit(pb, effects, c.fit, fixed, starts, current.levels)
+        lr_spec = float("nan")
+        if spectral is not None:
+            g = _held_fit(pb, effects, c.fit, fixed, starts, spectral[0])
+            lr_spec = 2 * (g.loglike - spectral[1]) if g is not None else float("nan")
+        return score, best, lr_spec
     except (ParameterError, FitError, np.linalg.LinAlgError) as e:
         say(f"  {c.name}: no fit ({e})")
-        return float("nan"), None
+        return float("nan"), None, float("nan")
+
+
+def _spectral(pb, current):
+    """(the record's spectral noise levels for the current model, its log L there), or None."""
+    try:
+        levels = pb.noise_start(current.effects, current.parameters)
+        return levels, pb.profile(current.effects, current.parameters, levels)[0]
+    except (ParameterError, FitError, np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return None
 
 
 def _full_fit(pb, f):
@@ -316,21 +338,27 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         if not remaining:
             break
         thr_n = len(remaining)
-        tried = []
+        tried, spec_lr = [], {}
+        spectral = _spectral(pb, current)
         for c in remaining:
             t0 = time.perf_counter()
-            score, f = _try(c, pb, current, say)
+            score, f, spec_lr[c.name] = _try(c, pb, current, spectral, say)
             ll = f.loglike if f is not None else -np.inf
             tried.append((c, ll, score, f))
-            say(f"  {c.name}: score {score:.4g}, LR (noise held) {2 * (ll - current.loglike):.4g} "
-                f"({time.perf_counter() - t0:.1f} s)")
+            say(f"  {c.name}: score {score:.4g}, LR (noise held) {2 * (ll - current.loglike):.4g}, "
+                f"at the spectral levels {spec_lr[c.name]:.4g} ({time.perf_counter() - t0:.1f} s)")
         ranked = prefer(sorted(tried, key=lambda t: -t[1]))
-        full = []
         top = ranked[0][1] - current.loglike if ranked else 0.0
-        for c, ll, score, f in ranked[:FULL_FITS]:
-            # (the runner-up only where its LR with the noise held is of the leader's order)
-            if f is None or (full and not ll - current.loglike > RUNNER_UP * top):
-                continue
+        # (the runner-up only where its LR with the noise held is of the leader's order)
+        picked = [t for i, t in enumerate(ranked[:FULL_FITS])
+                  if t[3] is not None and (i == 0 or t[1] - current.loglike > RUNNER_UP * top)]
+        # and the leader at the spectral levels, where that LR passes its threshold
+        lead = max(tried, key=lambda t: np.nan_to_num(spec_lr[t[0].name], nan=-np.inf), default=None)
+        if (lead is not None and lead[3] is not None and all(t[0] is not lead[0] for t in picked)
+                and spec_lr[lead[0].name] > threshold(len(lead[0].fit), thr_n)):
+            picked.append(lead)
+        full = []
+        for c, ll, score, f in picked:
             g = _full_fit(pb, f)
             full.append((c, g.loglike, score, g))
             say(f"  {c.name}: LR {2 * (g.loglike - current.loglike):.4g} (noise free)")

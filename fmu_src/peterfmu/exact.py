@@ -15,8 +15,9 @@ The common scale of all noise covariances is concentrated out (every level times
 leaves the gains unchanged, so its optimum is closed-form, :meth:`peterfmu.kalman.LogLik.best_scale`):
 one sensor level is held as the reference during the search, and the levels are reported with the
 scale applied. The optimizer is L-BFGS-B on parameters measured in units of their own standard
-error (a diagonal curvature probe at the start sets them), with central-difference gradients
-evaluated in threads (the C loop releases the GIL).
+error (a diagonal curvature probe at the start sets them), with forward-difference gradients
+evaluated in threads (the C loop releases the GIL); a sensor level's range starts at
+:data:`SENSOR_FLOOR`.
 
 Uncertainties: the observed information (central-difference Hessian of log L in all free
 parameters, every noise level included, at the optimum) and the sandwich covariance
@@ -41,6 +42,9 @@ from .parameters import ParameterError, Values
 
 LEVEL_RANGE = 1e3
 """How far a noise level may move from its start, each way, as a factor."""
+
+SENSOR_FLOOR = 1e-6
+"""The lowest white sensor noise a fit may reach, as a fraction of the channel's spread per sample."""
 
 
 INVALID = (ParameterError, np.linalg.LinAlgError, FloatingPointError, ValueError, OverflowError)
@@ -591,12 +595,24 @@ class Problem:
         return p, lv, fx, ok
 
     def level_bounds(self, name, ln_start):
-        """Range of a level's logarithm: within LEVEL_RANGE of its start (the spectra's estimate).
-        A model that lacks a line drives some levels to extremes to make up for it (a channel
-        without noise, a force without bound), where the innovations' covariance is singular to
-        round-off and the likelihood loses its digits."""
+        """Range of a level's logarithm: within LEVEL_RANGE of its start (the spectra's estimate),
+        and a sensor level not below :data:`SENSOR_FLOOR` of its channel's spread per sample. A
+        model that lacks a line drives some levels to extremes to make up for it (a channel without
+        noise, a force without bound), where the innovations' covariance is singular to round-off
+        and the likelihood loses its digits (below about 1e-6 of the spread: log L off its exact
+        scaling by 2e-9 of its quadratic sum there, 4e-5 at 1e-8)."""
         r = math.log(LEVEL_RANGE)
-        return (ln_start - r, ln_start + r)
+        lo, hi = ln_start - r, ln_start + r
+        if name.startswith("sensor_"):
+            lo = max(lo, math.log(self.sensor_floor(name[len("sensor_"):])))
+        return (min(lo, ln_start), hi)
+
+    def sensor_floor(self, channel) -> float:
+        """The lowest sensor level (one-sided ASD) a fit may reach on ``channel``: :data:`SENSOR_FLOOR`
+        of the channel's standard deviation per sample (a white ASD a has variance a^2 fs / 2)."""
+        col = self.y[:, self.channels.index(channel)]
+        spread = float(np.nanstd(col)) or 1.0
+        return SENSOR_FLOOR * spread * math.sqrt(2.0 / self.fs)
 
     def full_vector(self, fit: ExactFit):
         """(names, values, bounds) of every parameter the covariance is taken in: the fitted
