@@ -24,7 +24,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from .candidates import EXACTLY_DEGENERATE, candidate, candidates
-from .exact import FitError, NoiseSpec, Problem, guarded
+from .exact import INVALID, FitError, NoiseSpec, Problem, guarded
 from .parameters import ParameterError
 from .residuals import compare_fit
 from .spectral import apparent_hz
@@ -261,7 +261,7 @@ def _spectral(pb, current):
     try:
         levels = pb.noise_start(current.effects, current.parameters)
         return levels, pb.profile(current.effects, current.parameters, levels)[0]
-    except (ParameterError, FitError, np.linalg.LinAlgError, ValueError, FloatingPointError):
+    except (FitError, *INVALID):
         return None
 
 

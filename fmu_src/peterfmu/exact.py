@@ -30,6 +30,7 @@ import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.optimize import minimize, nnls
@@ -610,9 +611,13 @@ class Problem:
     def sensor_floor(self, channel) -> float:
         """The lowest sensor level (one-sided ASD) a fit may reach on ``channel``: :data:`SENSOR_FLOOR`
         of the channel's standard deviation per sample (a white ASD a has variance a^2 fs / 2)."""
-        col = self.y[:, self.channels.index(channel)]
-        spread = float(np.nanstd(col)) or 1.0
+        spread = float(self._spreads[self.channels.index(channel)]) or 1.0
         return SENSOR_FLOOR * spread * math.sqrt(2.0 / self.fs)
+
+    @cached_property
+    def _spreads(self) -> np.ndarray:
+        """Each channel's standard deviation over the record (one pass, at the first fit)."""
+        return np.nanstd(self.y, axis=0)
 
     def full_vector(self, fit: ExactFit):
         """(names, values, bounds) of every parameter the covariance is taken in: the fitted
