@@ -225,15 +225,7 @@ def _merge(a, b):
 
 def _held_fit(pb, effects, names, fixed, starts, levels):
     """The best fit of ``names`` from ``starts`` with the noise held at ``levels``, or None."""
-    best = None
-    for st in starts:
-        try:
-            f = pb.fit(effects, names, params={**fixed, **st}, levels=levels, free_noise=False)
-        except FitError:
-            continue
-        if best is None or f.loglike > best.loglike:
-            best = f
-    return best
+    return pb.fit_best(effects, names, [({**fixed, **st}, levels) for st in starts], free_noise=False)
 
 
 def _try(c, pb, current, spectral, say):
@@ -271,15 +263,9 @@ def _full_fit(pb, f):
     that lacked a line left some levels at the ends of their ranges; the joint fit from there can
     stay in a worse optimum, and from each spectral start in another one): the best, never below
     ``f``."""
-    best = f
-    for levels in [f.levels] + pb.noise_start(f.effects, f.parameters, every=True):
-        try:
-            g = pb.fit(f.effects, f.names, params=f.parameters, levels=levels)
-        except FitError:
-            continue
-        if g.loglike > best.loglike:
-            best = g
-    return best
+    g = pb.fit_best(f.effects, f.names, [(f.parameters, lv) for lv in
+                                         [f.levels] + pb.noise_start(f.effects, f.parameters, every=True)])
+    return g if g is not None and g.loglike > f.loglike else f
 
 
 def _sigmas(pb, fit):

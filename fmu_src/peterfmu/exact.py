@@ -541,16 +541,10 @@ class Problem:
         v0 = self.values(effects, params).values
         params = {**params, **{n: float(params.get(n, v0[n])) for n in names}}
         if levels is None and not names and free_noise:  # the noise alone: from both spectral starts
-            fits = []
-            for start in self.noise_start(effects, params, every=True):
-                try:
-                    fits.append(self.fit(effects, (), params, start, True, maxiter))
-                except FitError:
-                    continue
-            if not fits:
+            best = self.fit_best(effects, (), [(params, lv) for lv in self.noise_start(effects, params, every=True)],
+                                 True, maxiter)
+            if best is None:
                 raise FitError("no valid model at the start of the fit of the noise")
-            best = max(fits, key=lambda f: f.loglike)
-            best.evaluations = sum(f.evaluations for f in fits)
             return best
         levels = dict(levels or self.noise_start(effects, params))
         n0 = self.evaluations
@@ -570,6 +564,22 @@ class Problem:
             ll = self.evaluate(effects, params, levels).value
         return ExactFit(effects, params, tuple(names), levels, float(ll), len(names) + len(free_levels),
                         self.evaluations - n0, ok)
+
+    def fit_best(self, effects, names, starts, free_noise=True, maxiter=200) -> ExactFit | None:
+        """The best of the fits of ``names`` (:meth:`fit`) from each of ``starts``, (params, levels)
+        pairs, or None where no start gives a valid model; its ``evaluations`` are those of all."""
+        n0 = self.evaluations
+        best = None
+        for p, lv in starts:
+            try:
+                f = self.fit(effects, names, p, lv, free_noise, maxiter)
+            except FitError:
+                continue
+            if best is None or f.loglike > best.loglike:
+                best = f
+        if best is not None:
+            best.evaluations = self.evaluations - n0
+        return best
 
     def _stage(self, effects, names, params, levels, free_levels, maxiter):
         keys = list(names) + list(free_levels)
@@ -782,6 +792,8 @@ class Problem:
         return np.where(np.isfinite(out), out, h)
 
     def _maximize(self, f, x0, bounds, f0, maxiter):
+        """Maximise ``f`` from ``x0`` by L-BFGS-B in units of each parameter's standard error at the
+        start. Returns (x, f(x), converged)."""
         scale = self._scales(f, x0, bounds, f0)
         ub = [((lo - x) / s if np.isfinite(lo) else None, (hi - x) / s if np.isfinite(hi) else None)
               for x, s, (lo, hi) in zip(x0, scale, bounds)]

@@ -14,7 +14,7 @@ import numpy as np
 
 from .candidates import candidate
 from .effects import resolve
-from .exact import NoiseSpec, Problem
+from .exact import FitError, NoiseSpec, Problem
 from .parameters import ParameterError
 from .residuals import compare_fit
 
@@ -74,7 +74,9 @@ def _finite(v):
 
 def fit(measurement, effects=(), params=(), model="single", overrides=None, noise: NoiseSpec | None = None,
         workers=None, problem: Problem | None = None) -> FitResult:
-    """Fit the effects' parameters (and the re-estimated ``params``) to ``measurement``.
+    """Fit the effects' parameters (and the re-estimated ``params``) to ``measurement``: from every
+    start of the parameters (:meth:`peterfmu.exact.Problem.starts`) with each of the record's two
+    spectral noise starts, the best kept (the noise of a model that lacks a line has several optima).
 
     Parameters
     ----------
@@ -96,11 +98,11 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, nois
     if not names:
         raise ParameterError("nothing to fit: allowed --effect NAME (an effect with parameters) or --param NAME")
     pb = problem or Problem(measurement, model, overrides, noise, threads=workers)
-    best = None
-    for st in pb.starts(effects, names):
-        f = pb.fit(effects, names, params=st)
-        if best is None or f.loglike > best.loglike:
-            best = f
+    # every start of the parameters with each of the record's two spectral starts of the noise
+    best = pb.fit_best(effects, names, [(st, lv) for st in pb.starts(effects, names)
+                                        for lv in pb.noise_start(effects, st, every=True)])
+    if best is None:
+        raise FitError(f"no valid model at any start of the fit of {', '.join(names)}")
     cov = pb.covariance(best)
     cmp = compare_fit(pb, best)
     corr = cov.correlation(list(names))
