@@ -102,7 +102,7 @@ def test_user_effect_file_goes_through_the_same_api(doublet_csv, capsys):
     """validation/examples/electrostatic_spring.py: loaded by --effect-file, its parameter fitted by
     fit (none is hidden: it is within 3 sigma of 0) and listed. The model nests the anisotropy
     alone (k_es = 0), so its fit ends at least as high (to 1e-2, the optimizer's tolerance is
-    1e-4): from a single noise start it had ended 1.3e4 lower, with k_es 8.7 sigma from zero."""
+    1e-4); from a single noise start it ends 1.3e4 lower here, with k_es 8.7 sigma from zero."""
     assert main(["fit", str(doublet_csv), "--json", "--effect-file", "validation/examples/electrostatic_spring.py",
                  "--effect", "electrostatic_spring", "--effect", "swing_anisotropy"]) == 0
     out = json.loads(capsys.readouterr().out)

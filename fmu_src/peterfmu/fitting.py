@@ -98,7 +98,6 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, nois
     if not names:
         raise ParameterError("nothing to fit: allowed --effect NAME (an effect with parameters) or --param NAME")
     pb = problem or Problem(measurement, model, overrides, noise, threads=workers)
-    # every start of the parameters with each of the record's two spectral starts of the noise
     best = pb.fit_best(effects, names, [(st, lv) for st in pb.starts(effects, names)
                                         for lv in pb.noise_start(effects, st, every=True)])
     if best is None:
