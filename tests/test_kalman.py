@@ -12,10 +12,13 @@ from peterfmu.synth import process_noise as van_loan
 
 
 def dense_loglike(y, sys):
-    """log of the density of y (NaN dropped) integrated over the diffuse beta with a flat prior:
-    y = X beta + u, u ~ N(0, Sigma), the restricted likelihood
-    -1/2 [(M - d) log 2 pi + log|Sigma| + log|X' Sigma^-1 X| + y' (Sigma^-1 - Sigma^-1 X (X'Sigma^-1 X)^-1 X' Sigma^-1) y]
-    (de Jong 1991, eq. 2.3), with Sigma and X built sample by sample from the state-space model."""
+    """(profile, diffuse): log of the density of y (NaN dropped), y = X beta + u, u ~ N(0, Sigma),
+    with Sigma and X built sample by sample from the state-space model,
+
+    * maximised over beta (generalized least squares):
+      -1/2 [M log 2 pi + log|Sigma| + y' (Sigma^-1 - Sigma^-1 X (X'Sigma^-1 X)^-1 X' Sigma^-1) y];
+    * integrated over beta with a flat prior, the restricted likelihood (de Jong 1991, eq. 2.3):
+      the same with log|X' Sigma^-1 X| added and (M - d) in place of M."""
     N, p = y.shape
     A, Q, C = sys.A, sys.Q, sys.C
     n, d = sys.X0.shape
@@ -44,8 +47,10 @@ def dense_loglike(y, sys):
     sc = np.sqrt(np.diag(S))
     Ls = np.linalg.cholesky(S / np.outer(sc, sc))
     u = np.linalg.solve(Ls, s / sc)
-    logdet = 2 * np.sum(np.log(np.diag(L))) + 2 * np.sum(np.log(np.diag(Ls))) + 2 * np.sum(np.log(sc))
-    return -0.5 * ((len(yv) - d) * np.log(2 * np.pi) + logdet + ly @ ly - u @ u)
+    logdet = 2 * np.sum(np.log(np.diag(L)))
+    logdet_s = 2 * np.sum(np.log(np.diag(Ls))) + 2 * np.sum(np.log(sc))
+    return (-0.5 * (len(yv) * np.log(2 * np.pi) + logdet + ly @ ly - u @ u),
+            -0.5 * ((len(yv) - d) * np.log(2 * np.pi) + logdet + logdet_s + ly @ ly - u @ u))
 
 
 def simulate(sys, N, rng, start=1e-6):
@@ -79,10 +84,11 @@ CASES = {  # name: (model, overrides, effects, noise, fs, gaps)
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_diffuse_likelihood_equals_the_dense_gaussian_density(name):
-    """de Jong's diffuse likelihood by the filter (numpy reference and C loop, with and without the
-    steady gain) is the dense Gaussian density of a 40-sample record integrated over its unknown
-    start and offsets; tolerance 1e-9 relative (the dense form's own round-off is ~1e-10)."""
+def test_likelihood_equals_the_dense_gaussian_density_at_the_best_start(name):
+    """log L by the filter (numpy reference and C loop, with and without the steady gain) is the
+    dense Gaussian density of a 40-sample record maximised over its unknown start and offsets, and
+    its diffuse counterpart (de Jong) that density integrated over them; tolerance 1e-9 relative
+    (the dense form's own round-off is ~1e-10)."""
     model, ov, eff, noise, fs, gaps = CASES[name]
     lin = assemble(model, ov, resolve(eff))
     sys = kalman.discretize(lin, noise, fs)
@@ -91,10 +97,10 @@ def test_diffuse_likelihood_equals_the_dense_gaussian_density(name):
         y[10:13] = np.nan
         y[20, 2] = np.nan
         y[25, [0, 4]] = np.nan
-    ref = dense_loglike(y, sys)
-    for value in (kalman.loglike_reference(y, sys).value, kalman.loglike(y, sys).value,
-                  kalman.loglike(y, sys, steady=False).value):
-        assert value == pytest.approx(ref, rel=1e-9, abs=1e-9 * abs(ref))
+    ref, ref_diffuse = dense_loglike(y, sys)
+    for r in (kalman.loglike_reference(y, sys), kalman.loglike(y, sys), kalman.loglike(y, sys, steady=False)):
+        assert r.value == pytest.approx(ref, rel=1e-9, abs=1e-9 * abs(ref))
+        assert r.diffuse == pytest.approx(ref_diffuse, rel=1e-9, abs=1e-9 * abs(ref_diffuse))
 
 
 @pytest.mark.parametrize("model", ["single", "double"])
@@ -112,6 +118,7 @@ def test_steady_gain_and_fold_leave_the_likelihood_of_a_long_record_unchanged(mo
     fast = kalman.loglike(y, sys)
     assert fast.steady_at > 0 and fast.fold_at > 0
     assert fast.value == pytest.approx(ref.value, rel=1e-10)
+    assert fast.diffuse == pytest.approx(ref.diffuse, rel=1e-10)
     assert fast.n_obs == ref.n_obs == 6000 * 6 - 30 * 6 - 1
 
 
@@ -132,6 +139,7 @@ def test_a_barely_driven_mode_takes_the_steady_gain_at_once_and_stays_exact(mode
     assert 0 < fast.steady_at < 120
     assert kalman.loglike(y, sys, keep=True).steady_at == -1
     assert fast.value == pytest.approx(ref.value, rel=1e-10)
+    assert fast.diffuse == pytest.approx(ref.diffuse, rel=1e-10)
     np.testing.assert_allclose(fast.offsets, ref.offsets, rtol=1e-6, atol=1e-12)
 
 
@@ -181,6 +189,55 @@ def test_offsets_are_estimated_and_innovations_are_white_with_unit_variance():
     for j in range(6):
         assert np.nanvar(e[:, j]) == pytest.approx(1.0, abs=0.05)
         assert ljung_box(e[:, j])[1] > 1e-3
+
+
+@pytest.mark.parametrize("model, fs, N", [("single", 25.0, 50000), ("double", 10.0, 20000)])
+def test_the_known_starts_log_determinant_by_doubling_equals_the_covariance_recursion(model, fs, N):
+    """sum_k log det F_k of the filter that knows the start, from the Riccati maps of the record's
+    runs by doubling (in C and in numpy), equals the covariance recursion sample by sample (gaps of all channels, of
+    one, and scattered missing samples; red noise and a drift): 1e-12 relative (a few 1e-5 in
+    log L, far below any likelihood ratio that matters)."""
+    noise = kalman.Noise(red_hz=(0.05,), red_asd=((2e-9,) * 3 + (2e-8,) * 3,), drift_asd=(1e-10,) * 3 + (0,) * 3)
+    sys = kalman.discretize(assemble(model, {}), noise, fs)
+    y = np.zeros((N, 6))
+    y[1000:1030] = np.nan
+    y[5000:5010, 2] = np.nan
+    rng = np.random.default_rng(1)
+    y[rng.integers(0, N, 20), rng.integers(0, 6, 20)] = np.nan
+    P, want = sys.P0.copy(), 0.0
+    for o in np.isfinite(y):
+        if o.any():
+            C = sys.C[o]
+            F = C @ P @ C.T + np.diag(sys.R[o])
+            want += 2 * np.sum(np.log(np.diag(np.linalg.cholesky(F))))
+            P = P - np.linalg.solve(F, C @ P).T @ C @ P
+        P = sys.A @ P @ sys.A.T + sys.Q
+        P = 0.5 * (P + P.T)
+    for native in (True, False):  # the C loop and its numpy twin
+        got = kalman.known_start_logdet(sys, kalman.runs(y), native=native)
+        assert got == pytest.approx(want, rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_damped_mode_that_forgets_its_start_gains_no_likelihood_from_it(seed):
+    """A 2 h, 2 Hz null record whose bounce is barely driven (F_z 1e-16 N/sqrt(Hz), below the
+    sensor noise): the bounce damped to Q = 1 explains it no better, and log L, maximised over the
+    start, says so: |delta log L| below a quarter of the diagnosis's 1 % threshold for three
+    parameters (LR 11.3, peterfmu.diagnose.threshold). The diffuse likelihood instead rewards the damped
+    bounce by ~20 (its start, forgotten within seconds, no longer has to be determined: log det S
+    falls), which is why decisions do not rest on it."""
+    from peterfmu.diagnose import threshold
+    from peterfmu.parameters import Values
+    from peterfmu.synth import DEFAULT_FORCE_ASD, DEFAULT_SENSOR_ASD, synthesize
+    force = DEFAULT_FORCE_ASD[:2] + (1e-16,) + DEFAULT_FORCE_ASD[3:]
+    syn = synthesize("single", duration=7200, fs=2.0, seed=seed, force_asd=force)
+    noise = kalman.Noise(force_asd=force, sensor_asd=DEFAULT_SENSOR_ASD)
+    damping = resolve(("damping",))
+    ideal = kalman.loglike(syn.outputs, kalman.discretize(assemble("single", {}), noise, 2.0))
+    values = Values("single", {"loss_bounce": 1.0}, extra=damping[0].params)
+    damped = kalman.loglike(syn.outputs, kalman.discretize(assemble("single", values, damping), noise, 2.0))
+    assert abs(damped.value - ideal.value) < threshold(3, 1) / 4
+    assert damped.diffuse - ideal.diffuse > 15.0
 
 
 def test_closed_form_process_noise_equals_van_loans_exponential():

@@ -280,6 +280,7 @@ class Problem:
         self.overrides = dict(overrides or {})
         self.channels = tuple(measurement.channels)
         self.y = np.ascontiguousarray(measurement.array(), float)
+        self.runs = kalman.runs(self.y)
         self.fs = float(measurement.fs)
         self.noise_spec = noise or NoiseSpec()
         lin = assemble(model, self.values(()))
@@ -340,7 +341,7 @@ class Problem:
     def evaluate(self, effects, params, levels, keep=False) -> kalman.LogLik:
         """The log-likelihood at these values (no scale concentrated)."""
         self.evaluations += 1
-        return kalman.loglike(self.y, self.system(effects, params, levels), keep=keep)
+        return kalman.loglike(self.y, self.system(effects, params, levels), keep=keep, record_runs=self.runs)
 
     def profile(self, effects, params, levels) -> tuple[float, float]:
         """(log L with the common noise scale at its optimum, that scale c on the variances)."""

@@ -71,6 +71,7 @@ _INT, _PTR, _DOUBLE = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
 _SIGNATURES = {  # the C functions' result and argument types
     "pf_kalman": (_INT, [_INT] * 5 + [_PTR] * 9 + [_DOUBLE] * 2 + [_PTR] * 7 + [_INT, _PTR, ctypes.c_long, _PTR, _PTR]),
     "pf_adjoint": (_INT, [_INT] * 3 + [ctypes.c_long, _PTR, ctypes.c_long] + [_PTR] * 9),
+    "pf_known_logdet": (_INT, [_INT] * 2 + [_PTR] * 5 + [_INT, _PTR, ctypes.c_long] + [_PTR] * 3),
 }
 
 
@@ -90,6 +91,11 @@ def _bind(name: str):
 def adjoint():
     """The C function ``pf_adjoint`` (the reverse sweep of :func:`peterfmu.kalman.gradient`), or None."""
     return _bind("pf_adjoint")
+
+
+def known_logdet():
+    """The C function ``pf_known_logdet`` (:func:`peterfmu.kalman.known_start_logdet`), or None."""
+    return _bind("pf_known_logdet")
 
 
 def kalman():

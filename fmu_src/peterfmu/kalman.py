@@ -14,20 +14,24 @@ channel. The state may carry readout-noise states as well:
 * ``red``: Ornstein-Uhlenbeck readout noise per channel at a few corner frequencies (a sum of them
   makes a 1/f-like spectrum), started in its stationary distribution.
 
-The pendulum's own initial state (a ringing start) is unknown: it is diffuse, with the flat prior
-defined in the physical coordinates ``x = (q, q')`` [rad, m, rad/s, m/s] (and the channels' units
-for the offsets and drifts), the same for every model of a pendulum, so that a likelihood ratio
-between two models carries no log-determinant of a basis. The log-likelihood is de Jong's diffuse
-likelihood (de Jong 1991, "The diffuse Kalman filter", Ann. Statist. 19, 1073), the density of the
-record integrated over the diffuse part of the start::
+The pendulum's own initial state (a ringing start) and the offsets are unknown: beta, d fixed
+components in the physical coordinates ``x = (q, q')`` [rad, m, rad/s, m/s] (and the channels'
+units for the offsets and drifts), the same for every model of a record. The log-likelihood is the
+record's density maximised over beta (the profile likelihood: a likelihood ratio between two models
+is then the ordinary one)::
 
-    log L = -1/2 [ (M - d) log 2 pi + sum_k log det F_k + sum_k v_k' F_k^-1 v_k
-                   - s' S^-1 s + log det S ],
+    log L = -1/2 [ M log 2 pi + sum_k log det F_k + sum_k v_k' F_k^-1 v_k - s' S^-1 s ],
 
-M the number of finite samples, d the diffuse dimension, ``S = sum E_k' F_k^-1 E_k`` and
-``s = sum E_k' F_k^-1 v_k`` with ``E_k = C A_k + D`` the innovations' response to beta (the start
-``x_0 = X0 beta`` and the offsets ``D beta``). A NaN
-sample (a gap, or a channel missing at that time) is skipped: no update, the prediction goes on.
+M the number of finite samples, ``S = sum E_k' F_k^-1 E_k`` and ``s = sum E_k' F_k^-1 v_k`` with
+``E_k = C A_k + D`` the innovations' response to beta (the start ``x_0 = X0 beta`` and the offsets
+``D beta``), v_k and F_k the innovations and their covariances of the filter that knows beta. The
+quadratic part comes from de Jong's diffuse filter (de Jong 1991, "The diffuse Kalman filter", Ann.
+Statist. 19, 1073), which also gives the diffuse likelihood, the density integrated over beta with
+a flat prior, ``log L + 1/2 d log 2 pi - 1/2 log det S`` (:attr:`LogLik.diffuse`). Decisions do not
+use that one: its -1/2 log det S rises when a damped mode forgets its start, without any better fit
+of the data. The log-determinants sum log det F_k do not depend on the data, only on which samples
+are present (:func:`known_start_logdet`). A NaN sample (a gap, or a channel missing at that time)
+is skipped: no update, the prediction goes on.
 
 Two implementations: :func:`loglike_reference`, plain numpy, the augmented filter throughout (the
 tests' reference, checked against the dense Gaussian density of short records), and the C loop
@@ -242,20 +246,22 @@ def discretize(lin, noise: Noise, fs: float, channels=OUTPUTS) -> Discrete:
 
 @dataclass
 class LogLik:
-    """The diffuse log-likelihood of a record and what it is made of.
+    """The log-likelihood of a record and what it is made of.
 
     Attributes
     ----------
     value : float
-        log L (see the module docstring).
+        log L maximised over the start and the offsets (beta): the profile likelihood
+        -1/2 [M log 2 pi + logdet + quadratic] (see the module docstring).
     n_obs : int
         Finite samples M (all channels counted).
     n_diffuse : int
-        Diffuse dimension d.
+        Dimension d of beta.
     quadratic : float
-        sum v' F^-1 v - s' S^-1 s (the part a common noise scale multiplies by its inverse).
+        sum v' F^-1 v - s' S^-1 s: the innovations' quadratic sum with beta at its estimate (the
+        part a common noise scale multiplies by its inverse).
     logdet : float
-        sum log det F_k + log det S.
+        sum_k log det F_k of the filter that knows beta (:func:`known_start_logdet`).
     innovations : ndarray (N, p) or None
         Each channel's innovation over its own standard deviation, v_kc / sqrt(F_k,cc) (white with
         unit variance under the model), NaN where a sample is missing and while the start is not yet
@@ -282,16 +288,19 @@ class LogLik:
     offset_memory: int = -1
     """Samples after which the steady filter has forgotten a stretch's start (its closed loop's
     largest entry below 1e-20): the offsets' sums keep only those (-1: not reached)."""
+    diffuse: float = math.nan
+    """de Jong's diffuse log-likelihood, the density integrated over beta with a flat prior:
+    ``value - 1/2 log det S + 1/2 d log 2 pi``."""
 
     def scaled(self, c: float) -> float:
         """log L with every noise covariance (Q, R, P0) multiplied by ``c``: the filter's gains are
-        unchanged, so log L(c) = -1/2 [(M - d)(log 2 pi + log c) + logdet + quadratic / c]."""
-        m = self.n_obs - self.n_diffuse
+        unchanged, so log L(c) = -1/2 [M (log 2 pi + log c) + logdet + quadratic / c]."""
+        m = self.n_obs
         return -0.5 * (m * (math.log(2 * math.pi) + math.log(c)) + self.logdet + self.quadratic / c)
 
     def best_scale(self) -> float:
-        """The common noise scale c that maximises :meth:`scaled`: quadratic / (M - d)."""
-        return self.quadratic / (self.n_obs - self.n_diffuse)
+        """The common noise scale c that maximises :meth:`scaled`: quadratic / M."""
+        return self.quadratic / self.n_obs
 
 
 def _finish(n_obs, d, logdet_f, quad, s, S, innovations=None, terms=None, d1=0) -> LogLik:
@@ -311,10 +320,135 @@ def _finish(n_obs, d, logdet_f, quad, s, S, innovations=None, terms=None, d1=0) 
     else:
         logdet_s = 0.0
         beta = np.zeros(0)
-    logdet = logdet_f + logdet_s
-    m = n_obs - d
-    value = -0.5 * (m * math.log(2 * math.pi) + logdet + quad)
-    return LogLik(value, n_obs, d, quad, logdet, innovations, terms, offsets=beta[d1:])
+    value = -0.5 * (n_obs * math.log(2 * math.pi) + logdet_f + quad)
+    diffuse = -0.5 * ((n_obs - d) * math.log(2 * math.pi) + logdet_f + logdet_s + quad)
+    return LogLik(value, n_obs, d, quad, logdet_f, innovations, terms, offsets=beta[d1:], diffuse=diffuse)
+
+
+@dataclass(frozen=True)
+class Runs:
+    """A record's runs of consecutive samples with the same channels present (:func:`runs`).
+
+    Attributes
+    ----------
+    masks : ndarray (u, p) of bool
+        The distinct sets of channels present.
+    which : ndarray (r,) of int
+        Each run's set (a row of ``masks``).
+    length : ndarray (r,) of int
+        Each run's number of samples.
+    """
+
+    masks: np.ndarray
+    which: np.ndarray
+    length: np.ndarray
+
+
+def runs(y) -> Runs:
+    """The :class:`Runs` of ``y`` (N, p; NaN: missing)."""
+    obs = np.isfinite(np.asarray(y, float))
+    N = len(obs)
+    if N == 0:
+        return Runs(np.zeros((0, obs.shape[1]), bool), np.zeros(0, int), np.zeros(0, int))
+    first = np.concatenate([[0], np.flatnonzero(np.any(obs[1:] != obs[:-1], axis=1)) + 1])
+    length = np.diff(np.concatenate([first, [N]]))
+    masks, which = np.unique(obs[first], axis=0, return_inverse=True)
+    return Runs(masks, np.asarray(which).reshape(-1), length)
+
+
+def _root(G):
+    """A factor Lg (n, r) with Lg Lg' = G (symmetric positive semi-definite; its null space left out)."""
+    w, V = np.linalg.eigh(0.5 * (G + G.T))
+    keep = w > 0
+    return V[:, keep] * np.sqrt(w[keep])
+
+
+def _chol_logdet(M):
+    """(log det M, lower Cholesky factor) of a symmetric positive definite M."""
+    L = np.linalg.cholesky(0.5 * (M + M.T))
+    return 2.0 * float(np.sum(np.log(np.diag(L)))), L
+
+
+def _compose(first, then):
+    """The Riccati map of ``first`` followed by ``then``.
+
+    A map ``(A, G, H, c)`` takes the predicted covariance P over a run of samples to
+    ``A P (I + G P)^-1 A' + H`` and adds ``c + log det(I + G P)`` to sum_k log det F_k (one sample:
+    the record's A, G = C' R^-1 C of the channels present, H = Q, c = log det R). The composition
+    is the structured doubling algorithm's (Chu, Fan & Lin 2005), with every determinant that of a
+    symmetric positive definite I + Lg' H Lg."""
+    A1, G1, H1, c1 = first
+    A2, G2, H2, c2 = then
+    L2 = _root(G2)
+    if L2.shape[1] == 0:  # no channel present: prediction only
+        return A2 @ A1, G1, H2 + A2 @ H1 @ A2.T, c1 + c2
+    ld, Lm = _chol_logdet(np.eye(L2.shape[1]) + L2.T @ H1 @ L2)
+    X = np.linalg.solve(Lm, L2.T)                       # Lm^-1 L2'
+    inner = np.eye(len(A1)) - H1 @ L2 @ np.linalg.solve(Lm.T, X)  # (I + H1 G2)^-1
+    Y, Z = X @ A1, X @ H1
+    G = G1 + Y.T @ Y                                   # G1 + A1' G2 (I + H1 G2)^-1 A1
+    H = H2 + A2 @ (H1 - Z.T @ Z) @ A2.T                # H2 + A2 H1 (I + G2 H1)^-1 A2'
+    return A2 @ inner @ A1, 0.5 * (G + G.T), 0.5 * (H + H.T), c1 + c2 + ld
+
+
+def _apply(T, P):
+    """(the map's addition to sum log det F_k, the covariance after it) from P."""
+    A, G, H, c = T
+    L = _root(G)
+    if L.shape[1] == 0:
+        return c, A @ P @ A.T + H
+    ld, Lm = _chol_logdet(np.eye(L.shape[1]) + L.T @ P @ L)
+    Z = np.linalg.solve(Lm, L.T @ P)
+    Pn = A @ (P - Z.T @ Z) @ A.T + H
+    return c + ld, 0.5 * (Pn + Pn.T)
+
+
+def known_start_logdet(sys: Discrete, record_runs: Runs, native: bool = True) -> float:
+    """sum_k log det F_k of the Kalman filter that knows beta (the start and the offsets): its
+    covariance starts at P0 and does not depend on the data, only on which samples are present.
+
+    Each run of samples with the same channels is one Riccati map, the run's length in binary
+    powers of the one-sample map (doubling), so the cost is ~log2 N small-matrix products per
+    run, not a covariance recursion over the record: in C (``pf_known_logdet``), or in numpy
+    where the library is not available (and with ``native=False``)."""
+    if native:
+        from . import fastlik
+        f = fastlik.known_logdet()
+        if f is not None:
+            arrs = [np.ascontiguousarray(a, float) for a in (sys.A, sys.Q, sys.C, sys.R, sys.P0)]
+            masks = np.ascontiguousarray(record_runs.masks, np.uint8)
+            which = np.ascontiguousarray(record_runs.which, np.int_)
+            length = np.ascontiguousarray(record_runs.length, np.int_)
+            out = np.zeros(1)
+            status = f(sys.A.shape[0], sys.C.shape[0], *(a.ctypes.data for a in arrs), len(masks),
+                       masks.ctypes.data, len(length), which.ctypes.data, length.ctypes.data, out.ctypes.data)
+            if status:
+                raise np.linalg.LinAlgError("the known start's covariance lost its positive definiteness "
+                                            f"(status {status}: round-off only)")
+            return float(out[0])
+    n = sys.A.shape[0]
+    R = np.asarray(sys.R, float)
+    powers = {}
+    P = np.asarray(sys.P0, float).copy()
+    total = 0.0
+    for u, j in zip(record_runs.which, record_runs.length):
+        u, j = int(u), int(j)
+        if u not in powers:
+            obs = record_runs.masks[u]
+            Co, Ro = sys.C[obs], R[obs]
+            one = (sys.A, Co.T @ (Co / Ro[:, None]) if obs.any() else np.zeros((n, n)), sys.Q,
+                   float(np.sum(np.log(Ro))))
+            powers[u] = [one]
+        pw, i = powers[u], 0
+        while j:
+            if i == len(pw):
+                pw.append(_compose(pw[-1], pw[-1]))
+            if j & 1:
+                add, P = _apply(pw[i], P)
+                total += add
+            j >>= 1
+            i += 1
+    return total
 
 
 def loglike_reference(y, sys: Discrete, keep: bool = False) -> LogLik:
@@ -451,7 +585,7 @@ def constant_channels(sys: Discrete) -> np.ndarray:
     return out
 
 
-def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik:
+def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True, record_runs: Runs | None = None) -> LogLik:
     """log L of ``y`` (N, p; NaN: missing) under ``sys``, by the C loop (``native/kalman.c``): the
     augmented filter until the start is determined, then the ordinary one, then the steady-state
     gain of :func:`riccati` with the covariance's excess over it integrated out exactly;
@@ -468,6 +602,8 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
         see :func:`innovations` for those with the offsets estimated).
     steady : bool
         Use the steady-state gain (False: the covariance recursion throughout).
+    record_runs : Runs, optional
+        ``runs(y)``, where a caller evaluates the same record many times.
     """
     from . import fastlik
     f = fastlik.kalman()
@@ -483,7 +619,8 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True) -> LogLik
     status, out, beta, centre = _call(f, y, sys, pinf, lvbuf, constant_channels(sys).astype(np.intc),
                                       innov=innov, terms=terms)
     _raise_status(status, N, p, d)
-    return _loglik(out, sys, beta, centre, innov, terms)
+    ell = known_start_logdet(sys, record_runs if record_runs is not None else runs(y))
+    return _loglik(out, sys, beta, centre, ell, innov, terms)
 
 
 def _call(f, y, sys: Discrete, pinf, lvbuf, centred, innov=None, terms=None, mode=0, sched=None, stats=None,
@@ -506,12 +643,13 @@ def _call(f, y, sys: Discrete, pinf, lvbuf, centred, innov=None, terms=None, mod
     return status, out, beta, centre
 
 
-def _loglik(out, sys: Discrete, beta, centre, innov=None, terms=None) -> "LogLik":
-    """The :class:`LogLik` of a C run's outputs."""
+def _loglik(out, sys: Discrete, beta, centre, ell, innov=None, terms=None) -> "LogLik":
+    """The :class:`LogLik` of a C run's outputs and the known start's sum log det F_k ``ell``."""
     m, d = int(out[2]), sys.X0.shape[1]
-    return LogLik(-0.5 * ((m - d) * math.log(2 * math.pi) + out[0] + out[1]), m, d, float(out[1]), float(out[0]),
+    return LogLik(-0.5 * (m * math.log(2 * math.pi) + ell + out[1]), m, d, float(out[1]), ell,
                   innov, terms, int(out[3]), int(out[4]),
-                  beta[:d - sys.d1] + sys.D[:, sys.d1:].T @ centre, int(out[5]))
+                  beta[:d - sys.d1] + sys.D[:, sys.d1:].T @ centre, int(out[5]),
+                  diffuse=-0.5 * ((m - d) * math.log(2 * math.pi) + out[0] + out[1]))
 
 
 def _raise_status(status, N, p, d):
@@ -608,7 +746,9 @@ def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 
       (exactly: the quadratic sum is quadratic in them);
     * one reverse sweep over the steady samples (``pf_adjoint``) turns the statistics' dependence
       on the steady matrices (A, AG, Li, H, Phi) and on each stretch's start into seven sums,
-      contracted with those matrices' central differences.
+      contracted with those matrices' central differences;
+    * the log-determinant sum (:func:`known_start_logdet`) does not depend on the data: its
+      central differences directly.
 
     Parameters
     ----------
@@ -655,15 +795,16 @@ def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 
     if status == -4:
         return None
     _raise_status(status, N, p, d)
-    value = _loglik(out, sys0, beta, centre)
+    rr = runs(y)
+    value = _loglik(out, sys0, beta, centre, known_start_logdet(sys0, rr))
     nst = int(sched[2])
     if nst == 0:
         return Gradient(value, None, None)
     spans = sched[3:3 + 2 * nst].reshape(nst, 2)
     steady_samples = int(np.sum(spans[:, 1] - spans[:, 0]))
     k = len(x)
-    runs = 2 * k + 2 * nst * (p + 2 * n) - 2 * n - (2 * (p + n) if out[6] == 1 else 0)
-    if not always and not _cheaper_than_differences(N, N - steady_samples, runs, against or k + 1):
+    n_frozen = 2 * k + 2 * nst * (p + 2 * n) - 2 * n - (2 * (p + n) if out[6] == 1 else 0)
+    if not always and not _cheaper_than_differences(N, N - steady_samples, n_frozen, against or k + 1):
         return Gradient(value, None, None)
 
     stats = stats[:nst].copy()
@@ -692,12 +833,12 @@ def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 
     def step_run(i, step):
         if step == 0.0:
             o, a, pi = frozen(sys0, stats, pinf0)
-            return o, a, _steady_matrices(sys0, pi)
+            return o, a, _steady_matrices(sys0, pi), value.logdet
         xx = x.copy()
         xx[i] += step
         sy = system(xx)
         o, a, pi = frozen(sy, stats)
-        return o, a, _steady_matrices(sy, pi)
+        return o, a, _steady_matrices(sy, pi), known_start_logdet(sy, rr)
 
     def stat_run(s_, col, e):
         st = stats.copy()
@@ -757,10 +898,10 @@ def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 
         dlogdet = np.zeros(k)
         dquad = np.zeros(k)
         for i, ((up, down), (fu, fd)) in enumerate(zip(stencil, steps)):
-            (op, ap, mp), (om, am, mm_) = fu.result(), fd.result()
+            (op, ap, mp, lp), (om, am, mm_, lm) = fu.result(), fd.result()
             span = up - down
             dA, dAG, dLi, dH, dPhi = ((a - b) / span for a, b in zip(mp, mm_))
-            dlogdet[i] = (op[0] - om[0]) / span
+            dlogdet[i] = (lp - lm) / span
             dquad[i] = ((op[1] - om[1]) / span + np.sum(Mcy * dLi) - np.sum(Mca * dH)
                         + np.sum(Mla * (dA - AG0 @ dH)) + np.sum(Mly * (AG0 @ dLi)) + np.sum(Mll * dAG)
                         + np.sum(Mz1 * dH) + np.sum(Mz2 * dPhi) + np.sum(lam0 * (ap - am)) / span)

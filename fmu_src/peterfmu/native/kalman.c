@@ -996,3 +996,238 @@ int pf_adjoint(int N, int p, int n, long nst, const long *sched, long J, const d
     free(u);
     return 0;
 }
+
+/* ---- sum_k log det F_k of the filter that knows beta (peterfmu.kalman.known_start_logdet) ----
+ * A Riccati map (A, Lg, H, c) takes the predicted covariance P over a run of samples to
+ * A P (I + G P)^-1 A' + H and adds c + log det(I + G P) to the sum, G = Lg Lg' (Lg: n x r, r <= n).
+ * One sample: the record's A, Lg = C_o' R_o^-1/2 of the channels present, H = Q, c = log det R_o.
+ * Maps compose as in the structured doubling algorithm (Chu, Fan & Lin 2005); a run's length is
+ * composed in binary powers of its one-sample map. Every determinant is that of a symmetric
+ * positive definite I + Lg' X Lg, by Cholesky. */
+typedef struct { double *A, *L, *H, c; int r; } rmap;
+
+/* B (n x w, row-major) -> the same B B' with w <= n columns: Householder QR of B' (w x n),
+ * B B' = R' R, B <- R' (n x n lower). work: w * n + n doubles */
+static int compress(int n, int w, double *B, double *work)
+{
+    if (w <= n) return w;
+    double *T = work, *v = work + (size_t)w * n;  /* T = B' (w x n) */
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < w; j++) T[(size_t)j * n + i] = B[(size_t)i * w + j];
+    for (int k = 0; k < n; k++) {  /* column k of T, rows k..w-1 */
+        double nrm = 0.0;
+        for (int i = k; i < w; i++) nrm += T[(size_t)i * n + k] * T[(size_t)i * n + k];
+        nrm = sqrt(nrm);
+        if (nrm == 0.0) continue;
+        double x0 = T[(size_t)k * n + k], alpha = x0 > 0 ? -nrm : nrm;
+        /* v = x - alpha e1 (stored in column k below the diagonal plus v0) */
+        double v0 = x0 - alpha, vn = v0 * v0;
+        for (int i = k + 1; i < w; i++) vn += T[(size_t)i * n + k] * T[(size_t)i * n + k];
+        if (vn == 0.0) continue;
+        for (int j = k + 1; j < n; j++) {
+            double s = v0 * T[(size_t)k * n + j];
+            for (int i = k + 1; i < w; i++) s += T[(size_t)i * n + k] * T[(size_t)i * n + j];
+            s *= 2.0 / vn;
+            T[(size_t)k * n + j] -= s * v0;
+            for (int i = k + 1; i < w; i++) T[(size_t)i * n + j] -= s * T[(size_t)i * n + k];
+        }
+        T[(size_t)k * n + k] = alpha;
+        for (int i = k + 1; i < w; i++) T[(size_t)i * n + k] = 0.0;
+    }
+    (void)v;
+    /* R = T's first n rows (upper); B <- R' as n x n */
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < n; j++) B[(size_t)i * n + j] = j <= i ? T[(size_t)j * n + i] : 0.0;
+    return n;
+}
+
+/* M = I + L' X L (r x r) for symmetric X (n x n); its Cholesky factor in M and log det into *ld;
+ * 0 if not positive definite. work: n * r doubles */
+static int ilxl(int n, int r, const double *L, const double *X, double *M, double *ld, double *work)
+{
+    mm(X, L, work, n, n, r);  /* X L */
+    for (int i = 0; i < r; i++)
+        for (int j = 0; j <= i; j++) {
+            double t = i == j ? 1.0 : 0.0;
+            for (int k = 0; k < n; k++) t += L[(size_t)k * r + i] * work[(size_t)k * r + j];
+            M[i * r + j] = M[j * r + i] = t;
+        }
+    if (!chol(M, r)) return 0;
+    double s = 0.0;
+    for (int i = 0; i < r; i++) s += log(M[i * r + i]);
+    *ld = 2.0 * s;
+    return 1;
+}
+
+/* Z (r x n) = Lm^-1 L' Y for Y (n x n) */
+static void lsolve_lt(int n, int r, const double *Lm, const double *L, const double *Y, double *Z)
+{
+    for (int i = 0; i < r; i++)
+        for (int j = 0; j < n; j++) {
+            double t = 0.0;
+            for (int k = 0; k < n; k++) t += L[(size_t)k * r + i] * Y[(size_t)k * n + j];
+            Z[(size_t)i * n + j] = t;
+        }
+    for (int j = 0; j < n; j++) {  /* forward substitution, column by column */
+        for (int i = 0; i < r; i++) {
+            double t = Z[(size_t)i * n + j];
+            for (int k = 0; k < i; k++) t -= Lm[i * r + k] * Z[(size_t)k * n + j];
+            Z[(size_t)i * n + j] = t / Lm[i * r + i];
+        }
+    }
+}
+
+/* out = A X A' + H (n x n), symmetrized; work: n * n */
+static void axat_h(int n, const double *A, const double *X, const double *H, double *out, double *work)
+{
+    mm(A, X, work, n, n, n);
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j <= i; j++) {
+            double t = 0.0, u = 0.0;
+            for (int k = 0; k < n; k++) { t += work[i * n + k] * A[j * n + k]; u += work[j * n + k] * A[i * n + k]; }
+            out[i * n + j] = out[j * n + i] = 0.5 * (t + u) + 0.5 * (H[i * n + j] + H[j * n + i]);
+        }
+}
+
+/* P <- the map applied to P, *sum += its addition; 0 if a Cholesky fails. work: 4 n^2 + n */
+static int map_apply(int n, const rmap *T, double *P, double *sum, double *work)
+{
+    double *M = work, *Z = M + n * n, *X = Z + n * n, *w2 = X + n * n;
+    double ld = 0.0;
+    if (T->r > 0) {
+        if (!ilxl(n, T->r, T->L, P, M, &ld, w2)) return 0;
+        lsolve_lt(n, T->r, M, T->L, P, Z);  /* Lm^-1 L' P */
+        for (int i = 0; i < n; i++)
+            for (int j = 0; j < n; j++) {
+                double t = P[i * n + j];
+                for (int k = 0; k < T->r; k++) t -= Z[(size_t)k * n + i] * Z[(size_t)k * n + j];
+                X[i * n + j] = t;
+            }
+    } else memcpy(X, P, sizeof(double) * n * n);
+    axat_h(n, T->A, X, T->H, P, w2);
+    *sum += T->c + ld;
+    return 1;
+}
+
+/* out = T2 after T1 (out's arrays allocated by the caller, L with room for n columns); 0 if a
+ * Cholesky fails. work: 6 n^2 + 2 n doubles */
+static int map_compose(int n, const rmap *T1, const rmap *T2, rmap *out, double *work)
+{
+    double *M = work, *X = M + n * n, *Y = X + n * n, *B = Y + n * n, *w2 = B + 2 * n * n;
+    int r2 = T2->r, r1 = T1->r;
+    double ld = 0.0;
+    if (r2 == 0) {
+        mm(T2->A, T1->A, out->A, n, n, n);
+        memcpy(out->L, T1->L, sizeof(double) * (size_t)n * r1);
+        out->r = r1;
+        axat_h(n, T2->A, T1->H, T2->H, out->H, w2);
+        out->c = T1->c + T2->c;
+        return 1;
+    }
+    if (!ilxl(n, r2, T2->L, T1->H, M, &ld, w2)) return 0;
+    /* X = Lm^-1 L2' (r2 x n) */
+    for (int i = 0; i < r2; i++)
+        for (int j = 0; j < n; j++) X[(size_t)i * n + j] = T2->L[(size_t)j * r2 + i];
+    for (int j = 0; j < n; j++)
+        for (int i = 0; i < r2; i++) {
+            double t = X[(size_t)i * n + j];
+            for (int k = 0; k < i; k++) t -= M[i * r2 + k] * X[(size_t)k * n + j];
+            X[(size_t)i * n + j] = t / M[i * r2 + i];
+        }
+    /* inner = I - H1 X' X; A = A2 inner A1 */
+    for (int i = 0; i < n; i++)  /* w2 = H1 X' (n x r2) */
+        for (int k = 0; k < r2; k++) {
+            double t = 0.0;
+            for (int l = 0; l < n; l++) t += T1->H[i * n + l] * X[(size_t)k * n + l];
+            w2[(size_t)i * r2 + k] = t;
+        }
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < n; j++) {
+            double t = i == j ? 1.0 : 0.0;
+            for (int k = 0; k < r2; k++) t -= w2[(size_t)i * r2 + k] * X[(size_t)k * n + j];
+            B[i * n + j] = t;
+        }
+    mm(B, T1->A, Y, n, n, n);
+    mm(T2->A, Y, out->A, n, n, n);
+    /* G = G1 + (X A1)' (X A1): factor [L1 | (X A1)'] */
+    mm(X, T1->A, Y, r2, n, n);  /* X A1 (r2 x n) */
+    int w = r1 + r2;
+    for (int i = 0; i < n; i++) {
+        for (int k = 0; k < r1; k++) B[(size_t)i * w + k] = T1->L[(size_t)i * r1 + k];
+        for (int k = 0; k < r2; k++) B[(size_t)i * w + r1 + k] = Y[(size_t)k * n + i];
+    }
+    w = compress(n, w, B, w2);
+    memcpy(out->L, B, sizeof(double) * (size_t)n * w);
+    out->r = w;
+    /* H = H2 + A2 (H1 - Z'Z) A2', Z = X H1 */
+    mm(X, T1->H, Y, r2, n, n);
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < n; j++) {
+            double t = T1->H[i * n + j];
+            for (int k = 0; k < r2; k++) t -= Y[(size_t)k * n + i] * Y[(size_t)k * n + j];
+            M[i * n + j] = t;
+        }
+    axat_h(n, T2->A, M, T2->H, out->H, w2);
+    out->c = T1->c + T2->c + ld;
+    return 1;
+}
+
+/* sum_k log det F_k over the record's runs (which: each run's mask, a row of masks (nmask x p,
+ * 1 where the channel is present); length: its samples) from P0, into out[0]. Returns 0, -1 (no
+ * memory) or r + 1 when run r meets a matrix that is not positive definite (round-off only). */
+int pf_known_logdet(int n, int p, const double *A, const double *Q, const double *C, const double *R,
+                    const double *P0, int nmask, const unsigned char *masks, long nruns, const long *which,
+                    const long *length, double *out)
+{
+    enum { MAXPOW = 64 };
+    size_t nn = (size_t)n * n, per = 2 * nn + (size_t)n * (n + p);  /* A, H, L (room for n + p columns) */
+    long maxlen = 1;
+    for (long r = 0; r < nruns; r++) if (length[r] > maxlen) maxlen = length[r];
+    int npow = 1;
+    while (npow < MAXPOW - 1 && (1L << npow) <= maxlen) npow++;
+    size_t wsize = 8 * nn + 4 * (size_t)n + (size_t)(2 * n + p) * n;
+    double *mem = calloc((size_t)nmask * npow * per + nn + wsize, sizeof(double));
+    rmap *maps = calloc((size_t)nmask * npow, sizeof(rmap));
+    int *have = calloc((size_t)nmask, sizeof(int));
+    if (!mem || !maps || !have) { free(mem); free(maps); free(have); return -1; }
+    for (long i = 0; i < (long)nmask * npow; i++) {
+        maps[i].A = mem + i * per; maps[i].H = maps[i].A + nn; maps[i].L = maps[i].H + nn;
+    }
+    double *P = mem + (size_t)nmask * npow * per, *work = P + nn;
+    memcpy(P, P0, sizeof(double) * nn);
+    double total = 0.0;
+    int status = 0;
+    for (long run = 0; run < nruns && !status; run++) {
+        int u = (int)which[run];
+        rmap *pw = maps + (size_t)u * npow;
+        if (!have[u]) {  /* the one-sample map */
+            const unsigned char *o = masks + (size_t)u * p;
+            int r = 0;
+            double c = 0.0;
+            for (int q = 0; q < p; q++) if (o[q]) r++;
+            for (int i = 0; i < n; i++) {
+                int k = 0;
+                for (int q = 0; q < p; q++)
+                    if (o[q]) pw[0].L[(size_t)i * r + k++] = C[q * n + i] / sqrt(R[q]);
+            }
+            for (int q = 0; q < p; q++) if (o[q]) c += log(R[q]);
+            memcpy(pw[0].A, A, sizeof(double) * nn);
+            memcpy(pw[0].H, Q, sizeof(double) * nn);
+            r = compress(n, r, pw[0].L, work);
+            pw[0].r = r;
+            pw[0].c = c;
+            have[u] = 1;
+        }
+        long j = length[run];
+        for (int i = 0; j; i++, j >>= 1) {
+            if (i >= have[u]) {
+                if (!map_compose(n, &pw[i - 1], &pw[i - 1], &pw[i], work)) { status = (int)run + 1; break; }
+                have[u] = i + 1;
+            }
+            if ((j & 1) && !map_apply(n, &pw[i], P, &total, work)) { status = (int)run + 1; break; }
+        }
+    }
+    out[0] = total;
+    free(mem); free(maps); free(have);
+    return status;
+}
