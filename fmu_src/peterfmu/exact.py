@@ -135,7 +135,7 @@ class NoiseSpec:
     drift : bool
         A random-walk drift per channel (in place of the constant offset).
     offset : bool
-        A constant offset per channel (diffuse).
+        A constant offset per channel (unknown: log L is maximised over it).
     """
 
     red_hz: tuple = ()

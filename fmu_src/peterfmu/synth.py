@@ -25,8 +25,8 @@ DEFAULT_FORCE_ASD = (3e-10, 3e-10, 3e-9, 1e-13, 1e-13, 1e-13)
 """White force [N/sqrt(Hz)] on F_x F_y F_z and torque [N m/sqrt(Hz)] on tau_x tau_y tau_z: enough that
 every line of the paper's pendulum (torsion, both swings, bounce) stands well above the default
 sensor noise in a 2 h record, so a hidden effect at the sizes of the README's "Where detectability
-ends" shows. (Until 2026-12-15 it was 1e-12 / 1e-15: the swing and the bounce stayed below the
-sensor noise, and a swing effect hidden in a default record could not be seen at all.) What sets
+ends" shows (at 1e-12 / 1e-15 the swing and the bounce stay below the sensor noise, and a swing
+effect hidden in a default record cannot be seen at all). What sets
 the torsion frequency (kappa_t, I33) is pinned only weakly in 2 h records, whatever the
 excitation: see the README, "Fit with uncertainties, synthetic records"."""
 DEFAULT_SENSOR_ASD = (1e-9, 1e-9, 1e-9, 1e-8, 1e-8, 1e-8)
