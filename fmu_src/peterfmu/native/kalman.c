@@ -1007,11 +1007,11 @@ int pf_adjoint(int N, int p, int n, long nst, const long *sched, long J, const d
 typedef struct { double *A, *L, *H, c; int r; } rmap;
 
 /* B (n x w, row-major) -> the same B B' with w <= n columns: Householder QR of B' (w x n),
- * B B' = R' R, B <- R' (n x n lower). work: w * n + n doubles */
+ * B B' = R' R, B <- R' (n x n lower). work: w * n doubles */
 static int compress(int n, int w, double *B, double *work)
 {
     if (w <= n) return w;
-    double *T = work, *v = work + (size_t)w * n;  /* T = B' (w x n) */
+    double *T = work;  /* T = B' (w x n) */
     for (int i = 0; i < n; i++)
         for (int j = 0; j < w; j++) T[(size_t)j * n + i] = B[(size_t)i * w + j];
     for (int k = 0; k < n; k++) {  /* column k of T, rows k..w-1 */
@@ -1020,7 +1020,7 @@ static int compress(int n, int w, double *B, double *work)
         nrm = sqrt(nrm);
         if (nrm == 0.0) continue;
         double x0 = T[(size_t)k * n + k], alpha = x0 > 0 ? -nrm : nrm;
-        /* v = x - alpha e1 (stored in column k below the diagonal plus v0) */
+        /* the reflector's vector x - alpha e1: v0, then column k below the diagonal */
         double v0 = x0 - alpha, vn = v0 * v0;
         for (int i = k + 1; i < w; i++) vn += T[(size_t)i * n + k] * T[(size_t)i * n + k];
         if (vn == 0.0) continue;
@@ -1034,7 +1034,6 @@ static int compress(int n, int w, double *B, double *work)
         T[(size_t)k * n + k] = alpha;
         for (int i = k + 1; i < w; i++) T[(size_t)i * n + k] = 0.0;
     }
-    (void)v;
     /* R = T's first n rows (upper); B <- R' as n x n */
     for (int i = 0; i < n; i++)
         for (int j = 0; j < n; j++) B[(size_t)i * n + j] = j <= i ? T[(size_t)j * n + i] : 0.0;
