@@ -228,10 +228,10 @@ def _held_fit(pb, effects, names, fixed, starts, levels):
     return pb.fit_best(effects, names, [({**fixed, **st}, levels) for st in starts], free_noise=False)
 
 
-def _try(c, pb, current, spectral, say):
+def _try(c, pb, current, spectral):
     """The candidate ``c`` on top of ``current``: (score, fit with the noise held at the current
     levels, LR with the noise held at the record's spectral levels ``spectral`` = (levels, the
-    current model's log L there)) or (nan, None, nan)."""
+    current model's log L there), "") or (nan, None, nan, the reason there is no fit)."""
     effects = _merge(current.effects, c.effects)
     fixed = dict(current.parameters)
     try:
@@ -242,10 +242,9 @@ def _try(c, pb, current, spectral, say):
         if spectral is not None:
             g = _held_fit(pb, effects, c.fit, fixed, starts, spectral[0])
             lr_spec = 2 * (g.loglike - spectral[1]) if g is not None else float("nan")
-        return score, best, lr_spec
+        return score, best, lr_spec, ""
     except (ParameterError, FitError, np.linalg.LinAlgError) as e:
-        say(f"  {c.name}: no fit ({e})")
-        return float("nan"), None, float("nan")
+        return float("nan"), None, float("nan"), str(e)
 
 
 def _spectral(pb, current):
@@ -326,13 +325,18 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         thr_n = len(remaining)
         tried, spec_lr = [], {}
         spectral = _spectral(pb, current)
-        for c in remaining:
+        def attempt(c):
             t0 = time.perf_counter()
-            score, f, spec_lr[c.name] = _try(c, pb, current, spectral, say)
+            return (*_try(c, pb, current, spectral), time.perf_counter() - t0)
+
+        for c, (score, f, lr_spec, err, seconds) in zip(remaining, pb.map(attempt, remaining)):
+            if err:
+                say(f"  {c.name}: no fit ({err})")
+            spec_lr[c.name] = lr_spec
             ll = f.loglike if f is not None else -np.inf
             tried.append((c, ll, score, f))
             say(f"  {c.name}: score {score:.4g}, LR (noise held) {2 * (ll - current.loglike):.4g}, "
-                f"at the spectral levels {spec_lr[c.name]:.4g} ({time.perf_counter() - t0:.1f} s)")
+                f"at the spectral levels {spec_lr[c.name]:.4g} ({seconds:.1f} s)")
         ranked = prefer(sorted(tried, key=lambda t: -t[1]))
         top = ranked[0][1] - current.loglike if ranked else 0.0
         # (the runner-up only where its LR with the noise held is of the leader's order)
