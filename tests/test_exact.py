@@ -304,22 +304,17 @@ def test_score_statistics_match_the_likelihood_ratios_near_the_null_and_exist_at
 
 def test_a_fit_whose_optimum_is_on_a_bound_reaches_it():
     """log L rising steeply toward the bound 0.2 of its parameter (a sensor rotation's looks so from
-    zero), its per-sample terms equal shares of it: the scoring steps, lengthened by the line
-    search, end on the bound and the fit stops there (the gradient points out of the range);
-    tolerance 1e-12."""
+    zero): the optimizer's step to the bound, x0 + u s with the scale s = 3.7e-4 that rounds just
+    past 0.2 in floating point, is clipped onto it and valid, so the fit ends on the bound (it was
+    refused there and the fit stopped at its start, zero); tolerance 1e-12."""
+    from peterfmu.exact import guarded
     pb = Problem(as_measurement(synthesize("single", {}, duration=200.0, fs=2.0, seed=3)))
+    assert (0.2 / 3.7e-4) * 3.7e-4 > 0.2  # (the rounding this test is about)
+    pb._scales = lambda f, x, bounds, f0: np.array([3.7e-4])
     bounds = [(-0.2, 0.2)]
-    calls = []
-
-    def F(x):
-        calls.append(float(x[0]))
-        if not -0.2 <= x[0] <= 0.2:
-            return -np.inf, None
-        return 1e4 * x[0], np.full(400, 1e4 * x[0] / 400)
-
-    x, fx, ok = pb._maximize(F, np.array([0.0]), bounds, [1e-6], 50)
-    assert ok and x[0] == pytest.approx(0.2, abs=1e-12) and fx == pytest.approx(2000.0, rel=1e-12)
-    assert len(calls) < 60
+    f = guarded(lambda x: 1e4 * x[0], bounds)
+    x, fx, _ = pb._maximize(f, np.array([0.0]), bounds, f(np.array([0.0])), 50)
+    assert x[0] == pytest.approx(0.2, abs=1e-12) and fx == pytest.approx(2000.0, rel=1e-12)
 
 
 def test_whittle_levels_recover_the_levels_of_an_averaged_periodogram():

@@ -353,13 +353,13 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
             full.append((c, g.loglike, score, g))
             say(f"  {c.name}: LR {2 * (g.loglike - current.loglike):.4g} (noise free)")
         if step == 0:  # the candidates table: each alone on the baseline
-            for c, ll, score, f in ranked:
-                g = next((t[3] for t in full if t[0] is c), f)
+            fits = [next((t[3] for t in full if t[0] is c), f) for c, ll, score, f in ranked]
+            cmps = pb.map(lambda g: None if g is None else compare_fit(pb, g), fits)
+            for (c, ll, score, f), g, cc in zip(ranked, fits, cmps):
                 if g is None:
                     singles.append(Step(c.name, float("nan"), {}, -np.inf, float("nan"),
                                         threshold(len(c.fit), thr_n), score=score))
                     continue
-                cc = compare_fit(pb, g)
                 singles.append(Step(c.name, cc.error, {n: float(g.parameters[n]) for n in c.fit}, g.loglike,
                                     2 * (g.loglike - current.loglike), threshold(len(c.fit), thr_n),
                                     unexplained=[u["frequency_hz"] for u in cc.unexplained], score=score,

@@ -11,13 +11,14 @@ What a fit frees
   tau_y`` held at zero; in the 2-DoF pendulum all six are told apart); with ``--noise red`` or
   ``drift`` also the levels of those readout-noise states.
 
-Every level times the same factor leaves the gains unchanged, so the common scale of all noise
-covariances has a closed-form optimum (:meth:`peterfmu.kalman.LogLik.best_scale`): every fit
-starts from its levels rescaled to it, and a fit with the noise held keeps it at its optimum. The
-optimizer (:meth:`Problem._maximize`) is scoring: Levenberg-Marquardt steps on the outer product
-of the per-sample scores (forward differences of the per-sample terms, evaluated in threads: the
-C loop releases the GIL) with a line search along each step; independent fits run side by side
-(:meth:`Problem.map`). A sensor level's range starts at :data:`SENSOR_FLOOR`.
+The common scale of all noise covariances is concentrated out (every level times the same factor
+leaves the gains unchanged, so its optimum is closed-form, :meth:`peterfmu.kalman.LogLik.best_scale`):
+one sensor level is held as the reference during the search, and the levels are reported with the
+scale applied. The optimizer is L-BFGS-B on parameters measured in units of their own standard
+error (a diagonal curvature probe at the start sets them), with forward-difference gradients
+evaluated in threads (the C loop releases the GIL); a step's candidates are fitted side by side
+instead (:meth:`Problem.map`). A sensor level's range starts at
+:data:`SENSOR_FLOOR`.
 
 Uncertainties: the observed information (central-difference Hessian of log L in all free
 parameters, every noise level included, at the optimum) and the sandwich covariance
@@ -44,10 +45,6 @@ from .parameters import ParameterError, Values
 
 LEVEL_RANGE = 1e3
 """How far a noise level may move from its start, each way, as a factor."""
-
-TOLERANCE = 1e-3
-"""A fit stops when it predicts and last gained less than this in log L (its distance from the
-optimum is then about sqrt(2 TOLERANCE) = 0.045 standard errors)."""
 
 SENSOR_FLOOR = 1e-6
 """The lowest white sensor noise a fit may reach, as a fraction of the channel's spread per sample."""
@@ -291,6 +288,7 @@ class Problem:
         lin = assemble(model, self.values(()))
         self.inputs = identifiable_inputs(lin, channels=self.channels)
         self.level_names = self._level_names()
+        self.reference = f"sensor_{self.channels[0]}"
         self.threads = threads or max(1, min(len(os.sched_getaffinity(0)), 8))
         self._local = threading.local()
         self.evaluations = 0
@@ -343,12 +341,10 @@ class Problem:
     def system(self, effects, params, levels) -> kalman.Discrete:
         return kalman.discretize(self.linear(effects, params), self.noise(levels), self.fs, self.channels)
 
-    def evaluate(self, effects, params, levels, keep=False, terms=False) -> kalman.LogLik:
-        """The log-likelihood at these values (no scale concentrated; ``keep``, ``terms``: see
-        :func:`peterfmu.kalman.loglike`)."""
+    def evaluate(self, effects, params, levels, keep=False) -> kalman.LogLik:
+        """The log-likelihood at these values (no scale concentrated)."""
         self.evaluations += 1
-        return kalman.loglike(self.y, self.system(effects, params, levels), keep=keep, record_runs=self.runs,
-                              terms=terms)
+        return kalman.loglike(self.y, self.system(effects, params, levels), keep=keep, record_runs=self.runs)
 
     def profile(self, effects, params, levels) -> tuple[float, float]:
         """(log L with the common noise scale at its optimum, that scale c on the variances)."""
@@ -559,7 +555,7 @@ class Problem:
         ok = True
         if names:
             params, levels, ll, ok = self._stage(effects, names, params, levels, [], maxiter)
-        free_levels = list(self.level_names) if free_noise else []
+        free_levels = [n for n in self.level_names if n != self.reference] if free_noise else []
         if free_levels or not names:
             params, levels, ll, ok2 = self._stage(effects, names, params, levels, free_levels, maxiter)
             ok = ok and ok2
@@ -577,40 +573,23 @@ class Problem:
         """The best of the fits of ``names`` (:meth:`fit`) from each of ``starts``, (params, levels)
         pairs, or None where no start gives a valid model; its ``evaluations`` are those of all."""
         n0 = self.evaluations
-
-        def one(start):
-            try:
-                return self.fit(effects, names, start[0], start[1], free_noise, maxiter)
-            except FitError:
-                return None
-
         best = None
-        for f in self.map(one, starts):
-            if f is not None and (best is None or f.loglike > best.loglike):
+        for p, lv in starts:
+            try:
+                f = self.fit(effects, names, p, lv, free_noise, maxiter)
+            except FitError:
+                continue
+            if best is None or f.loglike > best.loglike:
                 best = f
         if best is not None:
             best.evaluations = self.evaluations - n0
         return best
 
     def _stage(self, effects, names, params, levels, free_levels, maxiter):
-        """Maximise log L over the physical parameters ``names`` and the logarithms of the levels
-        ``free_levels`` (:meth:`_maximize`). With the noise held (no ``free_levels``) log L is that
-        with the common noise scale at its optimum, the levels first rescaled to it (the per-sample
-        terms, at the levels given, are then those near the optimum's scale). Every fit starts from
-        the levels rescaled to that optimum."""
-        held = not free_levels
-        try:
-            c = self.profile(effects, params, levels)[1]
-        except INVALID as e:
-            raise FitError(f"no valid model at the start of the fit of {', '.join(names) or 'the noise'}: {e}") \
-                from None
-        levels = {n: v * math.sqrt(c) for n, v in levels.items()}
         keys = list(names) + list(free_levels)
         start = np.array([params[n] for n in names] + [math.log(levels[n]) for n in free_levels])
         bounds = [self.bounds(effects, n) for n in names] + [self.level_bounds(n, u)
                                                              for n, u in zip(free_levels, start[len(names):])]
-        h0 = [1e-6 * (max(abs(v), 1e-3 * (hi - lo)) if np.isfinite(hi - lo) else max(abs(v), 1e-12))
-              for v, (lo, hi) in zip(start[:len(names)], bounds)] + [1e-4] * len(free_levels)
 
         def unpack(x):
             p = {**params, **dict(zip(names, x[:len(names)]))}
@@ -619,20 +598,12 @@ class Problem:
                 lv[n] = math.exp(u)
             return p, lv
 
-        def F(x):
-            if any(not (lo <= xi <= hi) for xi, (lo, hi) in zip(x, bounds)):
-                return -np.inf, None
-            try:
-                r = self.evaluate(effects, *unpack(x), terms=True)
-            except INVALID:
-                return -np.inf, None
-            return (r.scaled(r.best_scale()) if held else r.value), r.terms
-
-        f0 = F(start)[0]
+        f = guarded(lambda x: self.profile(effects, *unpack(x))[0], bounds)
+        f0 = f(start)
         if not np.isfinite(f0):
             raise FitError(f"no valid model at the start of the fit of {', '.join(keys) or 'the noise'}")
         if keys:
-            x, fx, ok = self._maximize(F, start, bounds, h0, maxiter)
+            x, fx, ok = self._maximize(f, start, bounds, f0, maxiter)
         else:
             x, fx, ok = start, f0, True
         p, lv = unpack(x)
@@ -664,7 +635,8 @@ class Problem:
 
     def full_vector(self, fit: ExactFit):
         """(names, values, bounds) of every parameter the covariance is taken in: the fitted
-        physical ones and the natural logarithm of every noise level (no scale concentrated)."""
+        physical ones and the natural logarithm of every noise level (the reference's too: no scale
+        concentrated)."""
         names = list(fit.names) + [f"ln_{n}" for n in self.level_names]
         x = np.array([fit.parameters[n] for n in fit.names] + [math.log(fit.levels[n]) for n in self.level_names])
         bounds = [self.bounds(fit.effects, n) for n in fit.names] + [(-np.inf, np.inf)] * len(self.level_names)
@@ -782,8 +754,9 @@ class Problem:
 
     def map(self, f, items) -> list:
         """``[f(i) for i in items]`` with the items spread over :attr:`threads` threads, each ``f``
-        evaluating serially: independent fits share the cores better so (a fit's line search is
-        serial) and give the same results as one after the other."""
+        evaluating serially: many small fits (a step's candidates, most of one to three
+        parameters) share the cores better so than each spreading its few differences, and give
+        the same results as one after the other."""
         items = list(items)
         if self.threads < 2 or len(items) < 2 or getattr(self._local, "inside", False):
             return [f(i) for i in items]
@@ -842,103 +815,43 @@ class Problem:
                 break
         return np.where(np.isfinite(out), out, h)
 
-    def _maximize(self, F, x0, bounds, h0, maxiter, tol: float = TOLERANCE):
-        """Maximise log L by scoring: Levenberg-Marquardt steps on the outer product J of the
-        per-sample scores (BHHH; Berndt, Hall, Hall and Hausman 1974), each followed by a line
-        search on a parabola through log L along it.
+    def _maximize(self, f, x0, bounds, f0, maxiter):
+        """Maximise ``f`` from ``x0`` by L-BFGS-B in units of each parameter's standard error at the
+        start. Returns (x, f(x), converged)."""
+        scale = self._scales(f, x0, bounds, f0)
+        ub = [((lo - x) / s if np.isfinite(lo) else None, (hi - x) / s if np.isfinite(hi) else None)
+              for x, s, (lo, hi) in zip(x0, scale, bounds)]
+        h = 1e-3
+        best = {"u": np.zeros(len(x0)), "f": f0}
+        lo_b = np.array([lo for lo, _ in bounds], float)
+        hi_b = np.array([hi for _, hi in bounds], float)
 
-        ``F(x)`` gives (log L, its per-sample terms or None), and (-inf, None) outside ``bounds``
-        or the model's validity. Each iteration differences ``F`` forward along every axis: the
-        gradient g from the values, the per-sample scores from the terms, whose outer products
-        estimate the information (the innovations' scores are martingale differences). So an
-        iteration costs one evaluation per parameter, in threads, and from a start near the optimum
-        the steps (mu J + lambda diag J)^-1 g converge in about ten. Where the model misfits, J
-        misstates the curvature by a factor; the line search finds it along the step (the parabola
-        through log L at x, its slope g's and log L at x + s) and ``mu`` carries it to the next
-        steps. A parameter on a bound with the gradient pointing out of the range is held there.
-        The difference steps are 1e-3 of each parameter's standard error by J (``h0`` first). Stops
-        when the predicted gain and the last gain are below ``tol`` [log L].
+        def at(u):  # (a point the optimizer puts on a bound stays on it: x0 + u s rounds past it)
+            return np.clip(x0 + u * scale, lo_b, hi_b)
 
-        Returns (x, log L at x, converged)."""
-        lo = np.array([b[0] for b in bounds], float)
-        hi = np.array([b[1] for b in bounds], float)
-        x = np.clip(np.array(x0, float), lo, hi)
-        h0 = np.array(h0, float)
-        h = h0.copy()
-        fx, tx = F(x)
-        if not np.isfinite(fx):
-            return x, fx, False
-        lam, mu = 1e-3, 1.0
-        k = len(x)
+        def fg(u):  # log L and its forward-difference gradient (steps of 1e-3 standard errors)
+            x = at(u)
+            pts = [x]
+            for i in range(len(x)):
+                uu = u.copy()
+                uu[i] += h
+                pts.append(x0 + uu * scale)
+            vals = np.array(self._map(f, pts))
+            fx = vals[0]
+            if not np.isfinite(fx):
+                return 1e300, np.zeros(len(u))
+            if fx > best["f"]:
+                best.update(u=u.copy(), f=fx)
+            with np.errstate(invalid="ignore"):
+                g = (vals[1:] - fx) / h
+            if not np.all(np.isfinite(g)):  # a step beyond a bound: the backward difference there
+                for i in np.flatnonzero(~np.isfinite(g)):
+                    uu = u.copy()
+                    uu[i] -= h
+                    g[i] = (fx - f(at(uu))) / h
+            g = np.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
+            return -fx, -g
 
-        def trial(step):
-            xn = np.clip(x + step, lo, hi)
-            fn, tn = F(xn)
-            return xn, fn, tn
-
-        g = np.zeros(k)
-        scores = np.zeros((len(tx) if tx is not None else 0, k))
-
-        def differences(axes):
-            """g and the scores along ``axes`` by forward differences (backward at an upper bound)."""
-            pts, sign = [], []
-            for i in axes:
-                xx = x.copy()
-                sign.append(-1.0 if x[i] + h[i] > hi[i] else 1.0)
-                xx[i] += sign[-1] * h[i]
-                pts.append(xx)
-            for i, s_, r in zip(axes, sign, self._map(F, pts)):
-                g[i] = (r[0] - fx) * s_ / h[i]
-                ok = np.isfinite(g[i]) and tx is not None and r[1] is not None
-                scores[:, i] = np.nan_to_num((r[1] - tx) * s_ / h[i], nan=0.0, posinf=0.0, neginf=0.0) if ok else 0.0
-                if not np.isfinite(g[i]):  # a step beyond the model's validity: no gradient along it
-                    g[i] = 0.0
-
-        for _ in range(maxiter):
-            differences(range(k))
-            d = np.sqrt(np.einsum("ki,ki->i", scores, scores))
-            coarse = np.flatnonzero((d > 0) & (h * d > 0.1))  # a step wider than 0.1 standard errors
-            if len(coarse):
-                h[coarse] = np.clip(1e-3 / d[coarse], 1e-6 * h0[coarse], 1e6 * h0[coarse])
-                differences(coarse)
-            J = scores.T @ scores
-            d = np.sqrt(np.diag(J))
-            free = (d > 0) & ~(((x <= lo) & (g < 0)) | ((x >= hi) & (g > 0)))
-            if not free.any():
-                return x, fx, True
-            fi = np.flatnonzero(free)
-            Js = J[np.ix_(fi, fi)] / np.outer(d[fi], d[fi])
-            gs = g[fi] / d[fi]
-            gained, pred = 0.0, 0.0
-            while lam < 1e12:
-                step = np.zeros(k)
-                step[fi] = np.linalg.solve(Js + lam * np.eye(len(fi)), gs) / (mu * d[fi])
-                pred = float(g @ step - 0.5 * mu * step @ J @ step)
-                xn, fn, tn = trial(step)
-                if not fn > fx:
-                    lam *= 4
-                    continue
-                rho = (fn - fx) / pred if pred > 0 else 1.0
-                slope = float(g @ step)
-                t = 1.0
-                for _ in range(30):  # the parabola through fx (slope g's) and log L at t: its top
-                    kappa = 2.0 * (slope * t - (fn - fx)) / t ** 2
-                    ts = min(slope / kappa, 4.0 * t) if kappa > 0 else 4.0 * t
-                    if 0.7 * t <= ts <= 1.5 * t:
-                        break
-                    x2, f2, t2 = trial(ts * step)
-                    if not f2 > fn:
-                        break
-                    xn, fn, tn, t = x2, f2, t2, ts
-                gained = fn - fx
-                x, fx, tx = xn, fn, tn
-                mu = float(np.clip(mu / t, 1e-6, 1e6))
-                lam = lam / 3 if (t != 1.0 or rho > 0.75) else (lam * 2 if rho < 0.25 else lam)
-                lam = max(lam, 1e-9)
-                break
-            else:
-                return x, fx, pred < tol
-            h = np.where(d > 0, np.clip(1e-3 / np.where(d > 0, d, 1.0), 1e-6 * h0, 1e6 * h0), h)
-            if pred < tol and gained < tol:
-                return x, fx, True
-        return x, fx, False
+        res = minimize(fg, np.zeros(len(x0)), jac=True, method="L-BFGS-B", bounds=ub,
+                       options={"maxiter": maxiter, "ftol": 1e-10, "gtol": 1e-2, "maxls": 30})
+        return at(best["u"]), best["f"], bool(res.success)

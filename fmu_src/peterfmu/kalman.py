@@ -585,8 +585,7 @@ def constant_channels(sys: Discrete) -> np.ndarray:
     return out
 
 
-def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True, record_runs: Runs | None = None,
-            terms: bool = False) -> LogLik:
+def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True, record_runs: Runs | None = None) -> LogLik:
     """log L of ``y`` (N, p; NaN: missing) under ``sys``, by the C loop (``native/kalman.c``): the
     augmented filter until the start is determined, then the ordinary one, then the steady-state
     gain of :func:`riccati` with the covariance's excess over it integrated out exactly;
@@ -605,25 +604,20 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True, record_ru
         Use the steady-state gain (False: the covariance recursion throughout).
     record_runs : Runs, optional
         ``runs(y)``, where a caller evaluates the same record many times.
-    terms : bool
-        Also return the per-sample terms alone, at the cost of one evaluation: in steady stretches
-        those of the steady filter, without the share of the covariance's excess over the Riccati
-        solution (what the optimizer's per-sample scores need; ``keep`` gives the filter's own).
     """
     from . import fastlik
     f = fastlik.kalman()
     if f is None:
-        return loglike_reference(y, sys, keep or terms)
+        return loglike_reference(y, sys, keep)
     y = np.ascontiguousarray(y, float)
     N, p = y.shape
     n, d = sys.X0.shape
     pinf = np.ascontiguousarray(riccati(sys.A, sys.Q, sys.C, sys.R), float) if steady else None
     innov = np.empty((N, p)) if keep else None
-    mode = 3 if terms and not keep and steady else 0
-    terms = np.full(N, np.nan) if keep or terms else None  # (a sample without channels gets none)
+    terms = np.full(N, np.nan) if keep else None  # (a sample without channels gets none)
     lvbuf = np.empty((N, p)) if steady else None  # the steady stretches' innovations (the augmented columns' sums)
     status, out, beta, centre = _call(f, y, sys, pinf, lvbuf, constant_channels(sys).astype(np.intc),
-                                      innov=innov, terms=terms, mode=mode)
+                                      innov=innov, terms=terms)
     _raise_status(status, N, p, d)
     ell = known_start_logdet(sys, record_runs if record_runs is not None else runs(y))
     return _loglik(out, sys, beta, centre, ell, innov, terms)

@@ -37,9 +37,6 @@
  * offsets' posterior mean (d - d1); innov (N x p, may be NULL): each channel's innovation over its
  * own standard deviation, v_kc / sqrt(F_k,cc) (NaN where missing, and before the start is folded
  * in); terms (N, may be NULL): each sample's -1/2 (log det F_k + v_k' F_k^-1 v_k) (NaN likewise).
- * Mode 3 is mode 0 with the switch to the steady gain taken as without terms (the excess
- * integrated out): a steady sample's term is then that of the steady filter, -1/2 (log det Finf +
- * lv'lv), which leaves out the excess' share (the optimizer's per-sample scores need no more).
  *
  * The gradient's runs (peterfmu.kalman.gradient; innov and terms NULL, Pinf and lvbuf given):
  * mode 1 records the schedule into sched ([sample of the fold, J, stretches, then each stretch's
@@ -523,13 +520,11 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
               long maxst, double *stats, double *astore)
 {
     if (p > 64 || d + n > 256 || d1 > d || n <= 0) return -1;
-    int steady_terms = mode == 3;  /* terms of the steady filter, the excess integrated out */
-    if (mode == 3) mode = 0;
     if (mode && (!sched || !stats || !lvbuf || !Pinf || innov || terms || (mode == 1 && !astore))) return -1;
     /* beta inside: [start (d1) | n slots for the excess w | offsets]: the columns [d1, d1 + n) carry
      * the state's excess over the steady covariance while a steady stretch runs (see the header) */
     int dd = d + n, base = d1, wend = d1 + n;
-    int excess = Pinf && !innov && (!terms || steady_terms);   /* innov and terms want the filter's own innovations */
+    int excess = Pinf && !innov && !terms;   /* the per-sample records want the filter's own innovations */
     size_t sz = (size_t)n * (4 + 2 * dd + 3 * n + 3 * p) + (size_t)p * (n + 2 * dd + 2 * p + 4)
                 + (size_t)dd * (2 * dd + 4) + (size_t)(dd + n + 2) * dd + 64 + 4 * (size_t)dd
                 + (size_t)p * n + (size_t)n * n + (size_t)n * dd + (size_t)p * dd
