@@ -191,6 +191,21 @@ def test_offsets_are_estimated_and_innovations_are_white_with_unit_variance():
         assert ljung_box(e[:, j])[1] > 1e-3
 
 
+def test_a_sample_without_channels_has_no_per_sample_term():
+    """A record of 2 000 samples at 2 Hz with all six channels missing for 100 samples: the C loop's
+    per-sample terms (the sandwich covariance's scores) are NaN exactly there and finite at every
+    other sample after the start is folded in; no term is left as the memory held it."""
+    lin = assemble("single", {})
+    sys = kalman.discretize(lin, kalman.Noise(), 2.0)
+    y = simulate(sys, 2000, np.random.default_rng(5))
+    y[800:900] = np.nan
+    r = kalman.loglike(y, sys, keep=True)
+    gap = np.zeros(len(y), bool)
+    gap[800:900] = True
+    assert np.all(np.isnan(r.terms[gap]))
+    assert np.all(np.isfinite(r.terms[~gap][r.fold_at + 1:]))
+
+
 @pytest.mark.parametrize("model, fs, N", [("single", 25.0, 50000), ("double", 10.0, 20000)])
 def test_the_known_starts_log_determinant_by_doubling_equals_the_covariance_recursion(model, fs, N):
     """sum_k log det F_k of the filter that knows the start, from the Riccati maps of the record's
