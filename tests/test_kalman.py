@@ -203,7 +203,7 @@ def test_a_sample_without_channels_has_no_per_sample_term():
     gap = np.zeros(len(y), bool)
     gap[800:900] = True
     assert np.all(np.isnan(r.terms[gap]))
-    assert np.all(np.isfinite(r.terms[~gap][r.fold_at + 1:]))
+    assert np.all(np.isfinite(r.terms[~gap & (np.arange(len(y)) > r.fold_at)]))
 
 
 @pytest.mark.parametrize("model, fs, N", [("single", 25.0, 50000), ("double", 10.0, 20000)])

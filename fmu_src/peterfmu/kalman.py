@@ -614,7 +614,7 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True, record_ru
     n, d = sys.X0.shape
     pinf = np.ascontiguousarray(riccati(sys.A, sys.Q, sys.C, sys.R), float) if steady else None
     innov = np.empty((N, p)) if keep else None
-    terms = np.full(N, np.nan) if keep else None  # (a sample without channels gets none)
+    terms = np.empty(N) if keep else None
     lvbuf = np.empty((N, p)) if steady else None  # the steady stretches' innovations (the augmented columns' sums)
     status, out, beta, centre = _call(f, y, sys, pinf, lvbuf, constant_channels(sys).astype(np.intc),
                                       innov=innov, terms=terms)

@@ -654,6 +654,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
         }
         if (innov)
             for (int j = 0; j < p; j++) innov[(size_t)k * p + j] = NAN;
+        if (terms) terms[k] = NAN;  /* (a sample without channels has none) */
         if (m > 0) {
             for (int r = 0; r < m; r++) {
                 memcpy(Ck + (size_t)r * n, C + (size_t)obs[r] * n, sizeof(double) * n);
