@@ -351,3 +351,62 @@ def test_a_noise_fit_of_a_model_lacking_the_doublet_keeps_the_better_of_its_star
     alone = [pb.fit(levels=st).loglike for st in pb.noise_start((), {}, every=True)]
     assert max(alone) - min(alone) > 1e3  # (the claim's premise: the starts lead to different optima)
     assert pb.fit().loglike >= max(alone) - 1e-6
+
+
+def test_fits_side_by_side_give_the_fits_one_after_the_other():
+    """Problem.map (a step's candidates fitted in threads, each evaluating serially) returns what the
+    same fits give one after the other, in the items' order, to the last bit (the filter is
+    deterministic: tolerance 0); inside it a fit's own differences run serially (no threads within
+    threads)."""
+    import threading
+    m = record(duration=600.0, fs=2.0, seed=5)
+    pb = Problem(m, threads=2)
+    serial = Problem(m, threads=1)
+    levels = serial.noise_start()
+    names = ["kappa_t", "l_c", "kappa_b"]
+
+    def one(problem, name):
+        f = problem.fit((), (name,), levels=levels, free_noise=False, maxiter=20)
+        return f.parameters[name], f.loglike
+
+    expect = [one(serial, n) for n in names]
+    inner = []
+    orig = pb._map
+
+    def spy(f, points):
+        inner.append((threading.current_thread().name, getattr(pb._local, "inside", False)))
+        return orig(f, points)
+
+    pb._map = spy
+    got = pb.map(lambda n: one(pb, n), names)
+    assert got == expect
+    assert inner and all(flag for _, flag in inner)
+    assert not getattr(pb._local, "inside", False)  # (the flag is the worker's, reset after each item)
+
+
+def test_a_common_rotation_about_z_of_apparatus_and_readout_is_named_as_the_flat_combination():
+    """With isotropic forcing and sensors, turning the anisotropy's axes, the lever vector and the
+    readout about z by one angle leaves the model unchanged: the first-order information
+    (innovations' derivatives) is singular along d aniso_alpha = d xtalk_rz = 1,
+    d lever_kx = -lever_ky, d lever_ky = lever_kx (the rotation's tangent). Its smallest
+    eigenvector must be that direction to 1e-6 relative (central differences of the innovations)."""
+    from peterfmu.exact import ExactFit, describe_flat, guarded
+    effects = ("swing_anisotropy", "lever_coupling", "sensor_crosstalk")
+    truth = {"aniso_eps": 0.05, "aniso_alpha": -0.2, "lever_kx": 11.7, "lever_ky": -2.2,
+             "xtalk_rx": 2e-5, "xtalk_ry": -3e-5, "xtalk_rz": 1e-4}
+    m = record(effects, truth, duration=1800.0, fs=2.0, seed=7)
+    pb = Problem(m)
+    names = tuple(truth)
+    levels = {"sensor_x": 1e-9, "sensor_y": 1e-9, "sensor_z": 1e-9, "sensor_theta": 1e-8, "sensor_eta": 1e-8,
+              "sensor_phi": 1e-8, "force_F_x": 3e-10, "force_F_y": 3e-10, "force_F_z": 3e-9, "force_tau_z": 1e-13}
+    params = {**pb.values(effects).values, **truth}
+    fit = ExactFit(effects, params, names, levels, pb.evaluate(effects, params, levels).value, len(names) + 10)
+    full, x, bounds = pb.full_vector(fit)
+    f = guarded(lambda xx: pb._at(fit, xx).value, bounds)
+    h = 0.5 * pb._scales(f, x, bounds, f(x))  # (the covariance's steps: half a standard error)
+    flat = pb._flat_direction(fit, x, np.arange(len(x)), h, full)
+    expect = {"aniso_alpha": 1.0, "lever_kx": 2.2, "lever_ky": 11.7, "xtalk_rz": 1.0}
+    assert set(flat) == set(expect)
+    for n, v in expect.items():
+        assert flat[n] == pytest.approx(v, rel=1e-6), n
+    assert "d lever_ky = 11.7" in describe_flat(flat)

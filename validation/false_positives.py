@@ -2,7 +2,10 @@
 varied rates and seeds, single and double pendulum. Prints one line per record and the fraction
 with any selection, against the stated family-wise rate of a step (peterfmu.diagnose.ALPHA).
 
-    python validation/false_positives.py [--records N] [--duration SECONDS] [--model single|double|both]
+    python validation/false_positives.py [--records N] [--first I] [--duration SECONDS] [--model single|double|both]
+
+Record i has seed 9000 + i, rate RATES[i % 3] and a ringing start where i is odd; ``--first``
+continues a run (records first .. first + N - 1).
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ RATES = (1.0, 2.0, 4.0)
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--records", type=int, default=20, help="null records per model (default 20)")
+    p.add_argument("--first", type=int, default=0, help="index of the first record (default 0)")
     p.add_argument("--duration", type=float, default=7200.0, help="record length [s] (default 2 h)")
     p.add_argument("--model", choices=("single", "double", "both"), default="both")
     p.add_argument("--json", help="also write the results to this file")
@@ -29,7 +33,7 @@ def main(argv=None) -> int:
     for model in models:
         hits = 0
         rows = []
-        for i in range(args.records):
+        for i in range(args.first, args.first + args.records):
             fs = RATES[i % len(RATES)]
             seed = 9000 + i
             start = {"theta_start": 1e-5, "phi_start": 1e-4} if i % 2 else {}

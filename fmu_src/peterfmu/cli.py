@@ -314,6 +314,9 @@ def cmd_fit(args) -> int:
         print(f"{n:<14}{res.values[n]:>18.10g}{res.errors[n]:>12.3g}{res.sandwich.get(n, float('nan')):>12.3g}")
     if res.unconstrained:
         print("not constrained by this record: " + ", ".join(res.unconstrained))
+    if res.flat:
+        from .exact import describe_flat
+        print("  " + describe_flat(res.flat))
     if res.held:
         print("at a bound of its range (no sigma): " + ", ".join(res.held))
     if len(res.names) > 1:

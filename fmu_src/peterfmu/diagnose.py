@@ -24,7 +24,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from .candidates import EXACTLY_DEGENERATE, candidate, candidates
-from .exact import INVALID, FitError, NoiseSpec, Problem, guarded
+from .exact import INVALID, FitError, NoiseSpec, Problem, describe_flat, guarded
 from .parameters import ParameterError
 from .residuals import compare_fit
 from .spectral import apparent_hz
@@ -59,6 +59,9 @@ class Step:
     line_errors: list = field(default_factory=list)
     correlation: dict = field(default_factory=dict)
     """{"names": [...], "matrix": [[...]]}: the correlation of the fitted parameters (final step)."""
+    flat: dict = field(default_factory=dict)
+    """Where the final step's information is not definite, the combination log L is flat along
+    (:attr:`peterfmu.exact.Covariance.flat`)."""
 
     def as_dict(self):
         out = {"name": self.name, "error": self.error, "parameters": self.parameters, "loglike": self.loglike,
@@ -69,6 +72,8 @@ class Step:
         if self.correlation:
             out["correlation"] = {"names": self.correlation["names"],
                                   "matrix": [[_finite(c) for c in row] for row in self.correlation["matrix"]]}
+        if self.flat:
+            out["flat_direction"] = dict(self.flat)
         if self.note:
             out["note"] = self.note
         return out
@@ -268,15 +273,17 @@ def _full_fit(pb, f):
 
 
 def _sigmas(pb, fit):
-    """(sigma per fitted parameter, their correlation {"names", "matrix"}) from the observed information."""
+    """(sigma per fitted parameter, their correlation {"names", "matrix"}, the flat combination where
+    the information is not definite) from the observed information."""
     if not fit.names:
-        return {}, {}
+        return {}, {}, {}
     names = list(fit.names)
     try:
         cov = pb.covariance(fit, sandwich=False)
     except (ParameterError, FitError, np.linalg.LinAlgError):
-        return {n: float("nan") for n in names}, {}
-    return {n: cov.sigma(n) for n in names}, {"names": names, "matrix": cov.correlation(names).tolist()}
+        return {n: float("nan") for n in names}, {}, {}
+    sig = {n: float("nan") if n in cov.unconstrained else cov.sigma(n) for n in names}
+    return sig, {"names": names, "matrix": cov.correlation(names).tolist()}, cov.flat
 
 
 def _line_errors(cmp):
@@ -388,7 +395,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         remaining = [r for r in remaining if r is not c]
         say(f"  + {c.name}: error {comparisons[-2].error:.4g} -> {cmp.error:.4g}")
     if selected:
-        selected[-1].sigmas, selected[-1].correlation = _sigmas(pb, current)
+        selected[-1].sigmas, selected[-1].correlation, selected[-1].flat = _sigmas(pb, current)
     final = comparisons[-1]
     modes_hz = [mm["frequency_hz"] for mm in final.modes]
     unexplained = []
@@ -399,6 +406,12 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
     singles.sort(key=lambda s: -s.lr if np.isfinite(s.lr) else np.inf)
     return Diagnosis(model, conv, baseline, singles, selected, unexplained, comparisons, pb,
                      time.perf_counter() - t_start)
+
+
+def _sigma_text(sigma) -> str:
+    if sigma is None:
+        return ""
+    return f" +- {sigma:.2g}" if np.isfinite(sigma) else " (not constrained alone)"
 
 
 def format_diagnosis(d: Diagnosis) -> str:
@@ -419,11 +432,12 @@ def format_diagnosis(d: Diagnosis) -> str:
         out.append("  nothing selected: no candidate pays for its parameters")
     prev = d.baseline.error
     for s in d.selected:
-        par = ", ".join(f"{k}={v:.6g}" + (f" +- {s.sigmas[k]:.2g}" if k in s.sigmas else "")
-                        for k, v in s.parameters.items())
+        par = ", ".join(f"{k}={v:.6g}" + _sigma_text(s.sigmas.get(k)) for k, v in s.parameters.items())
         out.append(f"  + {s.name:<18} error {prev:.4g} -> {s.error:.4g}  (LR {s.lr:.4g} > {s.threshold:.3g})  {par}")
         if s.note:
             out.append(f"      {s.note}")
+        if s.flat:
+            out.append(f"      {describe_flat(s.flat)}")
         prev = s.error
     out += ["", "unexplained lines:" if d.unexplained else "unexplained lines: none"]
     for u in d.unexplained:

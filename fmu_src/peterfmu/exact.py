@@ -31,7 +31,7 @@ import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -239,6 +239,10 @@ class Covariance:
     sandwich: np.ndarray | None
     held: tuple = ()
     unconstrained: tuple = ()
+    flat: dict = field(default_factory=dict)
+    """Where the observed information is not definite: the combination of the fitted physical
+    parameters along which log L is flattest to first order, {name: change per unit of the first}
+    (:meth:`Problem._flat_direction`); empty otherwise."""
 
     def sigma(self, name, kind="observed"):
         i = self.names.index(name)
@@ -255,6 +259,23 @@ class Covariance:
         ok = np.isfinite(np.diag(c))
         c[np.diag_indices_from(c)] = np.where(ok, 1.0, np.nan)
         return c
+
+
+def describe_flat(flat: dict) -> str:
+    """The text of a flat combination (:attr:`Covariance.flat`) for the tables."""
+    first = next(iter(flat))
+    parts = ", ".join(f"d {n} = {v:.4g}" for n, v in flat.items())
+    return (f"log L is flat to first order along {parts} (per unit of {first}): the record constrains "
+            f"only combinations across that direction, not these parameters one by one")
+
+
+def _definite(info) -> bool:
+    """Whether a symmetric information matrix is positive definite (a Cholesky factor exists)."""
+    try:
+        np.linalg.cholesky(0.5 * (info + info.T))
+        return bool(np.all(np.isfinite(info)))
+    except np.linalg.LinAlgError:
+        return False
 
 
 class Problem:
@@ -559,7 +580,10 @@ class Problem:
         if free_levels or not names:
             params, levels, ll, ok2 = self._stage(effects, names, params, levels, free_levels, maxiter)
             ok = ok and ok2
-        _, c = self.profile(effects, params, levels)
+        try:
+            _, c = self.profile(effects, params, levels)
+        except INVALID as e:  # (the stages return a point they evaluated; round-off could still refuse it)
+            raise FitError(f"no valid model at the end of the fit of {', '.join(names) or 'the noise'}: {e}") from e
         try:
             scaled = {k: v * math.sqrt(c) for k, v in levels.items()}
             ll = self.evaluate(effects, params, scaled).value  # (the levels as returned give this log L)
@@ -642,11 +666,14 @@ class Problem:
         bounds = [self.bounds(fit.effects, n) for n in fit.names] + [(-np.inf, np.inf)] * len(self.level_names)
         return names, x, bounds
 
-    def _at(self, fit, x, keep=False):
+    def _values_at(self, fit, x):
+        """(parameters, levels) at the point ``x`` of :meth:`full_vector`."""
         k = len(fit.names)
         p = {**fit.parameters, **dict(zip(fit.names, x[:k]))}
-        lv = {n: math.exp(u) for n, u in zip(self.level_names, x[k:])}
-        return self.evaluate(fit.effects, p, lv, keep=keep)
+        return p, {n: math.exp(u) for n, u in zip(self.level_names, x[k:])}
+
+    def _at(self, fit, x, keep=False):
+        return self.evaluate(fit.effects, *self._values_at(fit, x), keep=keep)
 
     def covariance(self, fit: ExactFit, sandwich: bool = True) -> "Covariance":
         """The observed-information covariance (and the sandwich one) of every free parameter of
@@ -666,8 +693,11 @@ class Problem:
         free = ~held & np.isfinite(np.diag(info)) & (np.diag(info) > 0)
         cov = np.full((k, k), np.nan)
         unconstrained = []
+        flat = {}
         if free.any():
             sub = info[np.ix_(free, free)]
+            if not _definite(sub):  # (name the combination log L is flat along)
+                flat = self._flat_direction(fit, x, np.flatnonzero(free), h, names)
             try:
                 c = np.linalg.inv(sub)
             except np.linalg.LinAlgError:
@@ -703,7 +733,68 @@ class Problem:
                 elif not free[i] and not held[i]:
                     unconstrained.append(n)
         return Covariance(tuple(names), x, cov, sw, tuple(names[i] for i in np.flatnonzero(held)),
-                          tuple(unconstrained))
+                          tuple(unconstrained), flat)
+
+    def _flat_direction(self, fit, x, idx, h, names, samples: int = 200_000) -> dict:
+        """The combination of the physical parameters among ``idx`` along which log L is flattest
+        to first order at ``x``, {name: change per unit change of the first name}, or {}.
+
+        The first-order information sum_k dv_k' F^-1 dv_k + 1/2 tr(F^-1 dF F^-1 dF) (Harvey's
+        form; v the innovations with the offsets at their estimate, F the steady one, derivatives
+        by central differences with steps ``h``) over the samples after the start is folded in, at
+        most ``samples`` of them (every m-th): positive semi-definite by construction and free of
+        second differences of log L, so its smallest eigenvector is the flat combination to the
+        innovations' precision where the observed information, differenced along the parameters'
+        own axes, has lost it in round-off (a common rotation of the apparatus and the readout
+        about z: log L falls along it only at second order in the angle). Components below 1e-3
+        of the largest (in units of ``h``) are left out."""
+        N = len(self.y)
+        rows = None
+
+        def run(xx):
+            sys = self.system(fit.effects, *self._values_at(fit, xx))
+            first = kalman.loglike(self.y, sys, record_runs=self.runs)
+            off = sys.D[:, sys.d1:] @ first.offsets if sys.D.shape[1] > sys.d1 else 0.0
+            r = kalman.loglike(self.y - off, kalman.without_offsets(sys), keep=True)
+            F = sys.C @ kalman.riccati(sys.A, sys.Q, sys.C, sys.R) @ sys.C.T + np.diag(sys.R)
+            return r.innovations[rows] * np.sqrt(np.diag(F)), F
+
+        phys = [c for c, i in enumerate(idx) if i < len(fit.names)]
+        if len(phys) < 2:
+            return {}
+        try:
+            rows = np.arange(min(N - 1, 200), N, max(1, (N - 200) // samples))  # (the fold: ~d samples in)
+            v0, F0 = run(x)
+            pts = []
+            for i in idx:
+                for sgn in (1.0, -1.0):
+                    xx = x.copy()
+                    xx[i] += sgn * h[i]
+                    pts.append(xx)
+            rest = self._map(run, pts)
+            ok = np.all(np.isfinite(v0), axis=1)
+            for v, _ in rest:
+                ok &= np.all(np.isfinite(v), axis=1)
+            m = N / max(len(rows), 1)
+            L0 = np.linalg.cholesky(F0)
+            Fi = np.linalg.inv(F0)
+            J = np.stack([np.linalg.solve(L0, (rest[2 * c][0][ok] - rest[2 * c + 1][0][ok]).T).T / 2.0
+                          for c in range(len(idx))], axis=2)  # per unit of h
+            dF = [(rest[2 * c][1] - rest[2 * c + 1][1]) / 2.0 for c in range(len(idx))]
+            G = np.einsum("npi,npj->ij", J, J) * m
+            G += np.array([[0.5 * ok.sum() * m * np.trace(Fi @ a @ Fi @ b) for b in dF] for a in dF])
+            if not np.all(np.isfinite(G)):
+                return {}
+            u = np.linalg.eigh(0.5 * (G + G.T))[1][:, 0]
+        except INVALID:
+            return {}
+        u = u / np.max(np.abs(u))
+        keep = [c for c in phys if abs(u[c]) >= 1e-3]
+        if len(keep) < 2:
+            return {}
+        d = {names[idx[c]]: float(u[c] * h[idx[c]]) for c in keep}  # (in the parameters' units)
+        first = d[names[idx[keep[0]]]]
+        return {n: v / first for n, v in d.items()}
 
     def _hessian_of_values(self, f, f0, x, h):
         """log L's Hessian by central differences of its values: 2 k^2 evaluations."""

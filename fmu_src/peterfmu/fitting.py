@@ -40,6 +40,9 @@ class FitResult:
         Per channel, the innovations' Ljung-Box statistic, p-value and variance.
     held, unconstrained : tuple of str
         Parameters at a bound of their range; parameters the record does not constrain.
+    flat : dict
+        Where the information is not definite, the combination log L is flat along to first
+        order, {name: change per unit of the first} (:attr:`peterfmu.exact.Covariance.flat`).
     """
 
     values: dict
@@ -54,6 +57,7 @@ class FitResult:
     whiteness: dict = field(default_factory=dict)
     held: tuple = ()
     unconstrained: tuple = ()
+    flat: dict = field(default_factory=dict)
     comparison: object = field(default=None, repr=False)
     """The fitted model against its record (:class:`peterfmu.residuals.Comparison`)."""
 
@@ -64,7 +68,8 @@ class FitResult:
                 "correlation": {"names": list(self.names),
                                 "matrix": [[_finite(c) for c in row] for row in self.correlation.tolist()]},
                 "noise": self.levels, "whiteness": self.whiteness,
-                "held_at_bound": list(self.held), "unconstrained": list(self.unconstrained)}
+                "held_at_bound": list(self.held), "unconstrained": list(self.unconstrained),
+                "flat_direction": dict(self.flat)}
 
 
 def _finite(v):
@@ -110,4 +115,4 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, nois
     for n in cov.unconstrained:
         sig[n] = sw[n] = float("nan")
     return FitResult({n: float(best.parameters[n]) for n in names}, sig, corr, names, best.loglike, cmp.error, effects,
-                     sw, dict(best.levels), cmp.whiteness, cov.held, cov.unconstrained, cmp)
+                     sw, dict(best.levels), cmp.whiteness, cov.held, cov.unconstrained, cov.flat, cmp)

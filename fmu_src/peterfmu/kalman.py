@@ -731,7 +731,7 @@ def _submit_once(memo, submit, fn, i, step):
 
 
 def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 1,
-             against: int | None = None) -> "Gradient | None":
+             against: int | None = None, record_runs: Runs | None = None) -> "Gradient | None":
     """log L at ``x`` and the gradient of its sums by ``x``, exact to the central differences of
     small matrices: about three evaluations of the record whatever the number of parameters.
 
@@ -765,6 +765,8 @@ def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 
         Threads for the frozen runs (the reverse sweep runs beside them).
     against : int, optional
         The evaluations of log L the alternative costs (default: forward differences, k + 1).
+    record_runs : Runs, optional
+        :func:`runs` of ``y``, where the caller has it.
 
     Returns
     -------
@@ -795,7 +797,7 @@ def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 
     if status == -4:
         return None
     _raise_status(status, N, p, d)
-    rr = runs(y)
+    rr = record_runs if record_runs is not None else runs(y)
     value = _loglik(out, sys0, beta, centre, known_start_logdet(sys0, rr))
     nst = int(sched[2])
     if nst == 0:

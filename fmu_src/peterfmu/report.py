@@ -271,12 +271,20 @@ def diagnosis_document(diagnosis) -> Document:
         corr = last.correlation.get("matrix") if last.correlation else None
         doc.add(Heading("Fitted parameters of the final model"),
                 *_parameter_blocks(list(last.parameters), last.parameters, last.sigmas, correlation=corr))
+        if last.flat:
+            doc.add(Text(_flat_text(last.flat)))
     doc.add(Heading("The final model: where it fails"), *line_blocks(final),
             Heading("The final model's innovations per channel"), breakdown_table(final),
             Heading("The final model's modes"), modes_table(pb, final.fit))
     for lab, cmp in zip(labels[:-1], diagnosis.comparisons[:-1]):
         doc.add(Heading(f"{lab}: where it fails", 3), *line_blocks(cmp))
     return doc
+
+
+def _flat_text(flat) -> str:
+    from .exact import describe_flat
+    text = describe_flat(flat)
+    return text[0].upper() + text[1:] + "."
 
 
 def fit_document(problem, result, comparison) -> Document:
@@ -287,6 +295,8 @@ def fit_document(problem, result, comparison) -> Document:
                                result.correlation))
     if result.unconstrained:
         doc.add(Text("Not constrained by this record: " + ", ".join(f"`{n}`" for n in result.unconstrained)))
+    if result.flat:
+        doc.add(Text(_flat_text(result.flat)))
     if result.held:
         doc.add(Text("At a bound of its range (no sigma): " + ", ".join(f"`{n}`" for n in result.held)))
     doc.add(Heading("Where it fails"), *line_blocks(comparison),

@@ -227,6 +227,54 @@ static int steady_gain(int n, int p, const double *A, const double *C, const dou
     return 1;
 }
 
+/* out_i = init_i + s (sum_j M1_ij x1_j + sum_j M2_ij x2_j) for i < rows (M1: rows x n1, M2: rows x n2,
+ * row-major; init NULL: 0; s = +1 or -1), each sum in the order of j as a plain loop row by row,
+ * four rows at a time: their sums are independent chains in registers (row by row, or by columns
+ * through memory, the recursion waits on each add in turn) */
+static inline void rowdots(int rows, const double *M1, int n1, const double *x1, const double *M2, int n2,
+                           const double *x2, const double *init, int s, double *out)
+{
+    int i = 0;
+    for (; i + 4 <= rows; i += 4) {
+        double t0 = init ? init[i] : 0.0, t1 = init ? init[i + 1] : 0.0;
+        double t2 = init ? init[i + 2] : 0.0, t3 = init ? init[i + 3] : 0.0;
+        const double *r0 = M1 + (size_t)i * n1, *r1 = r0 + n1, *r2 = r1 + n1, *r3 = r2 + n1;
+        if (s > 0)
+            for (int j = 0; j < n1; j++) { t0 += r0[j] * x1[j]; t1 += r1[j] * x1[j]; t2 += r2[j] * x1[j]; t3 += r3[j] * x1[j]; }
+        else
+            for (int j = 0; j < n1; j++) { t0 -= r0[j] * x1[j]; t1 -= r1[j] * x1[j]; t2 -= r2[j] * x1[j]; t3 -= r3[j] * x1[j]; }
+        if (M2) {
+            const double *g0 = M2 + (size_t)i * n2, *g1 = g0 + n2, *g2 = g1 + n2, *g3 = g2 + n2;
+            for (int j = 0; j < n2; j++) { t0 += g0[j] * x2[j]; t1 += g1[j] * x2[j]; t2 += g2[j] * x2[j]; t3 += g3[j] * x2[j]; }
+        }
+        out[i] = t0; out[i + 1] = t1; out[i + 2] = t2; out[i + 3] = t3;
+    }
+    for (; i < rows; i++) {
+        double t = init ? init[i] : 0.0;
+        const double *r0 = M1 + (size_t)i * n1;
+        if (s > 0)
+            for (int j = 0; j < n1; j++) t += r0[j] * x1[j];
+        else
+            for (int j = 0; j < n1; j++) t -= r0[j] * x1[j];
+        if (M2) {
+            const double *g0 = M2 + (size_t)i * n2;
+            for (int j = 0; j < n2; j++) t += g0[j] * x2[j];
+        }
+        out[i] = t;
+    }
+}
+
+/* Lis = Linf^-1 (lower triangular), the steady loop's whitening without divisions */
+static void lower_inverse(int p, const double *Linf, double *Lis)
+{
+    double col[64];
+    for (int j = 0; j < p; j++) {
+        for (int r = 0; r < p; r++) col[r] = (r == j) ? 1.0 : 0.0;
+        fsub(Linf, p, col);
+        for (int r = 0; r < p; r++) Lis[r * p + j] = r >= j ? col[r] : 0.0;
+    }
+}
+
 /* S[lo:, lo:] += E'E and s[lo:] += E'l for E (m x c, row stride c) */
 static void accumulate(int d, int lo, int m, int c, const double *E, const double *l, double *S, double *s)
 {
@@ -303,14 +351,8 @@ static void flush_offsets(int n, int p, int d, int base, int lo, long k0, long n
     if (zin) memcpy(r, zin, sizeof(double) * n);   /* (the frozen runs of the gradient: z given) */
     else for (long j = (ns < J ? ns : J) - 1; j >= 0; j--) {
         const double *lv = lvbuf + (size_t)(k0 + j) * p;
-        for (int i = 0; i < n; i++) {  /* (HT: H', PhiT: Phi', rows contiguous) */
-            double t = 0.0;
-            const double *hi = HT + (size_t)i * p, *pi = PhiT + (size_t)i * n;
-            for (int q = 0; q < p; q++) t += hi[q] * lv[q];
-            for (int m = 0; m < n; m++) t += pi[m] * r[m];
-            r2[i] = t;
-        }
-        memcpy(r, r2, sizeof(double) * n);
+        rowdots(n, HT, p, lv, PhiT, n, r, NULL, 1, r2);  /* (HT: H', PhiT: Phi', rows contiguous) */
+        for (int i = 0; i < n; i++) r[i] = r2[i];
     }
     if (zout) memcpy(zout, r, sizeof(double) * n);
     for (int i = 0; i < c; i++) {
@@ -529,7 +571,8 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                 + (size_t)dd * (2 * dd + 4) + (size_t)(dd + n + 2) * dd + 64 + 4 * (size_t)dd
                 + (size_t)p * n + (size_t)n * n + (size_t)n * dd + (size_t)p * dd
                 + 12 * (size_t)n * n + 2 * (size_t)n * dd + (size_t)n * p + 2 * (size_t)n + (size_t)p
-                + 2 * (size_t)n * dd + (size_t)p * dd + 3 * (size_t)n * n + 2 * (size_t)n;
+                + 2 * (size_t)n * dd + (size_t)p * dd + 3 * (size_t)n * n + 2 * (size_t)n
+                + (size_t)p * p;
     double *mem = calloc(sz, sizeof(double));
     if (!mem) return -1;
     double *a = mem, *a2 = a + n, *Am = a2 + n, *Am2 = Am + (size_t)n * dd, *P = Am2 + (size_t)n * dd;
@@ -542,6 +585,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
     double *X0i = work2 + 12 * (size_t)n * n + 2 * (size_t)n * dd + (size_t)n * p + 2 * (size_t)n + (size_t)p;
     double *Di = X0i + (size_t)n * dd, *Ex = Di + (size_t)p * dd, *Ev = Ex + (size_t)n * n, *ew = Ev + (size_t)n * n;
     double *sdx = ew + n;
+    double *Lis = sdx + n;  /* Linf^-1: no division in the steady recursion's path */
     int obs[64];
 
     for (int i = 0; i < n; i++)
@@ -602,16 +646,19 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
         }
         if (steady && m == p) {
             /* phase 3: v = y - C a, lv = Linf^-1 v, a = A a + AG lv */
-            for (int j = 0; j < p; j++) {
-                double t = yk[j] - centre[j];
-                const double *cj = C + (size_t)j * n;
-                for (int i = 0; i < n; i++) t -= cj[i] * a[i];
-                lv[j] = t;
-                if (innov) innov[(size_t)k * p + j] = t / sdinf[j];
-            }
-            fsub(Linf, p, lv);
+            double v[64], w[64];
+            for (int j = 0; j < p; j++) w[j] = yk[j] - centre[j];
+            rowdots(p, C, n, a, NULL, 0, NULL, w, -1, v);
+            if (innov)
+                for (int j = 0; j < p; j++) innov[(size_t)k * p + j] = v[j] / sdinf[j];
             double q = 0.0;
-            for (int j = 0; j < p; j++) q += lv[j] * lv[j];
+            for (int j = 0; j < p; j++) {
+                double t = 0.0;
+                const double *lj = Lis + (size_t)j * p;
+                for (int i = 0; i <= j; i++) t += lj[i] * v[i];
+                lv[j] = t;
+                q += t * t;
+            }
             kadd(&quad, &cquad, q);
             if (mode == 1) {
                 kadd(&qs, &cqs, q);
@@ -624,17 +671,14 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             if (terms) terms[k] = -0.5 * (ldinf + q);
             if (c > 0) {  /* the augmented columns' sums at the stretch's end (flush_offsets) */
                 for (int j = 0; j < p; j++) sumlv[j] += lv[j];
-                if (nseg < Jdecay) memcpy(lvbuf + (size_t)k * p, lv, sizeof(double) * p);
+                if (nseg < Jdecay) {
+                    double *lk = lvbuf + (size_t)k * p;
+                    for (int j = 0; j < p; j++) lk[j] = lv[j];
+                }
                 nseg++;
             }
-            for (int i = 0; i < n; i++) {
-                double t = 0.0;
-                const double *ai = A + (size_t)i * n, *gi = AG + (size_t)i * p;
-                for (int j = 0; j < n; j++) t += ai[j] * a[j];
-                for (int j = 0; j < p; j++) t += gi[j] * lv[j];
-                a2[i] = t;
-            }
-            memcpy(a, a2, sizeof(double) * n);
+            rowdots(n, A, n, a, AG, p, lv, NULL, 1, a2);
+            for (int i = 0; i < n; i++) a[i] = a2[i];  /* (a loop: memcpy of n doubles is a call) */
             continue;
         }
         if (steady) {  /* a missing channel: the stretch's sums, the excess folded in, the covariance recursion */
@@ -831,6 +875,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
             if (close) {
                 if (!have_inf) {
                     if (!steady_gain(n, p, A, C, R, Pinf, G, Linf, AG, &ldinf, sdinf)) { status = k + 1; break; }
+                    lower_inverse(p, Linf, Lis);
                     have_inf = 1;
                 }
                 if (dd - lo > 0 && !have_off) {
