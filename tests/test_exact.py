@@ -410,3 +410,20 @@ def test_a_common_rotation_about_z_of_apparatus_and_readout_is_named_as_the_flat
     for n, v in expect.items():
         assert flat[n] == pytest.approx(v, rel=1e-6), n
     assert "d lever_ky = 11.7" in describe_flat(flat)
+
+
+def test_the_inference_runs_blas_on_one_thread_and_restores_it():
+    """Inside a function wrapped by one_blas_thread (diagnose, fit, every CLI command) each BLAS
+    library numpy and scipy load runs on one thread (the likelihood's own threads use the cores);
+    afterwards the caller's setting is back (exact counts, threadpoolctl's report)."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    import scipy.linalg  # noqa: F401  (scipy's own OpenBLAS loaded)
+    from peterfmu.exact import one_blas_thread
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+
+    before = blas_threads()
+    inside = one_blas_thread(blas_threads)()
+    assert inside and all(n == 1 for n in inside)
+    assert blas_threads() == before

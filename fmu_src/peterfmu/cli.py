@@ -496,10 +496,10 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from .effects import EffectError
-    from .exact import FitError
+    from .exact import FitError, one_blas_thread
     from .measurement import DataError
     try:
-        return args.func(args)
+        return one_blas_thread(args.func)(args)
     except (ParameterError, UserError, FileNotFoundError, DataError, EffectError) as err:
         print(f"peterfmu {args.command}: error: {err}", file=sys.stderr)
         return EXIT_USAGE

@@ -24,7 +24,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from .candidates import EXACTLY_DEGENERATE, candidate, candidates
-from .exact import INVALID, FitError, NoiseSpec, Problem, describe_flat, guarded
+from .exact import INVALID, FitError, NoiseSpec, Problem, describe_flat, guarded, one_blas_thread
 from .parameters import ParameterError
 from .residuals import compare_fit
 from .spectral import apparent_hz
@@ -290,6 +290,7 @@ def _line_errors(cmp):
     return [{"frequency_hz": ln.frequency_hz, "error": ln.error} for ln in cmp.lines]
 
 
+@one_blas_thread
 def diagnose(measurement, model="single", overrides=None, names=None, max_steps: int = 4,
              progress=None, workers: int | None = None, noise: NoiseSpec | None = None,
              segment_s: float | None = None) -> Diagnosis:

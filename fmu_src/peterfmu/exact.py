@@ -27,6 +27,7 @@ innovations, so block sums of them are unbiased).
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import threading
@@ -52,6 +53,22 @@ SENSOR_FLOOR = 1e-6
 
 INVALID = (ParameterError, np.linalg.LinAlgError, FloatingPointError, ValueError, OverflowError)
 """What a model raises where it is not valid (a parameter out of range, a singular filter)."""
+
+
+def one_blas_thread(fn):
+    """``fn`` run with numpy's and scipy's BLAS on one thread (threadpoolctl, where installed): the
+    likelihood's own threads (:meth:`Problem._map`) use the cores, and BLAS threads spinning
+    between the model's small products took 15 % of them (the 2 h, 25 Hz bench diagnosis 105 s
+    instead of 127 s on 2 cores)."""
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:
+            return fn(*args, **kwargs)
+        with threadpool_limits(1, "blas"):
+            return fn(*args, **kwargs)
+    return wrapped
 
 
 def guarded(fn, bounds):

@@ -14,7 +14,7 @@ import numpy as np
 
 from .candidates import candidate
 from .effects import resolve
-from .exact import FitError, NoiseSpec, Problem
+from .exact import FitError, NoiseSpec, Problem, one_blas_thread
 from .parameters import ParameterError
 from .residuals import compare_fit
 
@@ -77,6 +77,7 @@ def _finite(v):
     return float(v) if np.isfinite(v) else None
 
 
+@one_blas_thread
 def fit(measurement, effects=(), params=(), model="single", overrides=None, noise: NoiseSpec | None = None,
         workers=None, problem: Problem | None = None) -> FitResult:
     """Fit the effects' parameters (and the re-estimated ``params``) to ``measurement``: from every
