@@ -423,7 +423,10 @@ def test_the_inference_runs_blas_on_one_thread_and_restores_it():
     def blas_threads():
         return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
 
-    before = blas_threads()
-    inside = one_blas_thread(blas_threads)()
-    assert inside and all(n == 1 for n in inside)
-    assert blas_threads() == before
+    with threadpoolctl.threadpool_limits(2, "blas"):  # (the tests' environment holds BLAS at 1: conftest)
+        before = blas_threads()
+        inside = one_blas_thread(blas_threads)()
+        after = blas_threads()
+    assert before and all(n == 2 for n in before)
+    assert all(n == 1 for n in inside) and len(inside) == len(before)
+    assert after == before
