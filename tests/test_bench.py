@@ -11,7 +11,7 @@ def test_unknown_bench_section_is_refused_by_name(capsys):
     assert main(["bench", "--only", "warp"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
-    assert "--only 'warp': allowed step_cost, large_steps, likelihood, diagnosis, loading" in err
+    assert "--only 'warp': allowed step_cost, large_steps, likelihood, diagnosis, campaign, loading" in err
 
 
 def test_quick_loading_section_reports_every_reader_as_one_json_object(capsys, tmp_path):

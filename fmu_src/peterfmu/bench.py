@@ -21,6 +21,12 @@ diagnosis
     ``diagnose`` on a 2 h, 25 Hz, 6-channel record (quick: 20 min) and a 1-day record (not in
     quick): wall time, peak memory, and the ratio to one ``scipy.signal.welch`` pass over the
     same data with the same segments (the floor of any spectral method).
+campaign
+    ``peterfmu campaign diagnose`` of 24 records of 2 h at 4 Hz (quick: 4 of 20 min at 2 Hz) on a
+    Dask LocalCluster of one worker per core, against the same records one after the other in
+    this process (each on one core, as a worker runs it) and against ``diagnose`` one record
+    after the other with its own threads (what a user without campaigns does): wall times, their
+    ratios, and whether the cluster's rows equal the serial ones.
 loading
     Reading a 1-day CSV (quick: 2 h) with :func:`peterfmu.measurement.read_csv`, against
     ``numpy.loadtxt`` and pandas' C parser on the same file, and the same record from HDF5.
@@ -40,7 +46,7 @@ import numpy as np
 
 from .model import OUTPUTS
 
-SECTIONS = ("step_cost", "large_steps", "likelihood", "diagnosis", "loading")
+SECTIONS = ("step_cost", "large_steps", "likelihood", "diagnosis", "campaign", "loading")
 
 _EMPTY_SLAVE = '''"""An FMU that does nothing, with six outputs: the step-cost floor of pythonfmu + fmpy."""
 import builtins
@@ -289,6 +295,49 @@ def diagnosis(quick: bool, workdir: Path, progress=print) -> dict:
                  f"{w * 1e3:.0f} ms), peak {row['peak_rss_mb']:.0f} MB (+ workers {row['peak_worker_rss_mb']:.0f} MB)"
                  f", selected {', '.join(row['selected']) or 'nothing'}")
     return out
+
+
+# -- campaign -------------------------------------------------------------------------------------
+def campaign(quick: bool, workdir: Path, progress=print) -> dict:
+    """A campaign of records on a LocalCluster against the same records serially."""
+    import math
+
+    from . import campaign as cp
+    from .diagnose import diagnose
+    from .effects import resolve
+    from .measurement import read_measurement
+    from .synth import synthesize
+    n, duration, fs = (4, 1200.0, 2.0) if quick else (24, 7200.0, 4.0)
+    paths = []
+    for i in range(n):  # every other record with a hidden swing anisotropy
+        eff = ("swing_anisotropy",) if i % 2 else ()
+        ov = dict(aniso_eps=0.01, aniso_alpha=math.radians(-13)) if i % 2 else {}
+        path = workdir / f"campaign_{i:02d}.h5"
+        synthesize("single", {**ov, "eta_start": 2e-5}, resolve(eff), duration=duration, fs=fs, seed=100 + i).to_hdf5(path)
+        paths.append(str(path))
+    t0 = time.perf_counter()
+    serial = cp.diagnose_campaign(paths, workdir / "serial", quiet=True)
+    t_serial = time.perf_counter() - t0
+    progress(f"  {n} records of {duration / 3600:g} h at {fs:g} Hz, one after the other on one core: {t_serial:.1f} s")
+    t0 = time.perf_counter()
+    for p in paths:
+        diagnose(read_measurement(p))
+    t_threads = time.perf_counter() - t0
+    progress(f"  the same with diagnose's own threads: {t_threads:.1f} s")
+    t0 = time.perf_counter()
+    with cp.engine() as run:
+        workers = len(run.client.scheduler_info()["workers"])
+        par = cp.diagnose_campaign(paths, workdir / "cluster", run=run, quiet=True)
+    t_cluster = time.perf_counter() - t0
+    same = [{k: v for k, v in r.items() if k != "seconds"} for r in par.rows] == \
+           [{k: v for k, v in r.items() if k != "seconds"} for r in serial.rows]
+    progress(f"  on a LocalCluster of {workers} workers (its start included): {t_cluster:.1f} s, "
+             f"{t_cluster / t_serial:.2f} x the serial time, {t_cluster / t_threads:.2f} x diagnose's own threads; "
+             f"rows {'equal' if same else 'DIFFERENT'} to the serial ones")
+    return {"records": n, "duration_s": duration, "fs_hz": fs, "workers": workers, "serial_s": t_serial,
+            "serial_threads_s": t_threads, "cluster_s": t_cluster, "ratio_to_serial": t_cluster / t_serial,
+            "ratio_to_serial_threads": t_cluster / t_threads, "rows_equal": same,
+            "selected": [r["selected"] for r in par.rows]}
 
 
 # -- loading --------------------------------------------------------------------------------------

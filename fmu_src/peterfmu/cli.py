@@ -356,6 +356,130 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def _campaign_options(args, effects=None):
+    from .campaign import Options
+    _load_effect_files(args)
+    return Options(model=args.model, overrides=tuple(sorted(_overrides(args, effects).items())), noise=args.noise,
+                   candidates=tuple(getattr(args, "candidate", None) or ()), max_steps=getattr(args, "max_steps", 4),
+                   gaps=args.gaps, segment_s=args.segment,
+                   effect_files=tuple(os.path.abspath(f) for f in getattr(args, "effect_file", None) or ()))
+
+
+def _numbers(text, label):
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"{label} {text!r}: allowed a comma-separated list of numbers") from None
+    if not vals:
+        raise UserError(f"{label} {text!r}: allowed a comma-separated list of one or more numbers")
+    return vals
+
+
+def cmd_campaign(args) -> int:
+    """Many records (or synthetic ones) on Dask: diagnose, a joint fit, calibrate, detectability."""
+    from pathlib import Path
+
+    from . import campaign as cp
+    say = _progress(args) or (lambda s: None)
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UserError(f"--out {args.out!r}: cannot create the folder ({err.strerror})") from None
+    if getattr(args, "workers", None) is not None and args.workers < 1:
+        raise UserError(f"--workers {args.workers}: allowed 1 or more")
+    try:
+        what = args.campaign_command
+        if what == "diagnose":
+            opts = _campaign_options(args)
+            with cp.engine(args.scheduler, args.workers, args.serial, say) as run:
+                res = cp.diagnose_campaign(args.records, out, opts, run, args.resume, say, args.quiet)
+            if args.json:
+                print(json.dumps({"rows": res.rows, "files": [str(f) for f in res.files]}, default=cp._jsonable))
+                return 0
+            print(f"{'record':<40} {'status':<7} {'selected':<36} {'error':>10} {'s':>7}")
+            for r in res.rows:
+                if r["status"] == "ok":
+                    print(f"{r['record'][-40:]:<40} {'ok':<7} {r['selected'] or '-':<36} "
+                          f"{r['baseline_error']:.4g} -> {r['final_error']:.4g} {r.get('seconds', 0):7.1f}")
+                else:
+                    print(f"{r['record'][-40:]:<40} failed  {r['message']}")
+            print("wrote " + ", ".join(str(f) for f in res.files) + f" and {out / 'records'}/"
+                  + (f" ({res.resumed} records resumed)" if res.resumed else ""))
+            return 0
+        if what == "fit":
+            shared = tuple(n.strip() for n in args.shared.split(",") if n.strip())
+            opts = _campaign_options(args, tuple(args.effect or ()) or None)
+            with cp.engine(args.scheduler, args.workers, args.serial, say) as run:
+                jf = cp.joint_fit(args.joint, shared, opts, tuple(args.effect or ()), run, say, quiet=args.quiet)
+            (out / "joint_fit.json").write_text(json.dumps(jf.as_json(), indent=1, default=cp._jsonable))
+            files = cp.write_table(jf.records, out, "joint_fit_records")
+            if args.json:
+                print(json.dumps(jf.as_json(), default=cp._jsonable))
+                return 0
+            ok = sum(r["status"] == "ok" for r in jf.records)
+            print(f"joint fit over {ok} of {len(jf.records)} records ({jf.iterations} Newton iterations); "
+                  f"sum log L {jf.loglike:.10g}")
+            print(f"{'parameter':<14}{'joint estimate':>18}{'sigma':>12}")
+            for n in jf.names:
+                print(f"{n:<14}{jf.values[n]:>18.10g}{jf.sigmas[n]:>12.3g}")
+            print(f"one value for all records against one per record: LR {jf.lr_consistency:.4g} on {jf.dof} "
+                  f"degrees of freedom, p = {jf.p_consistency:.3g}")
+            for r in jf.records:
+                if r["status"] != "ok":
+                    print(f"  {r['record']}: failed: {r['message']}")
+            print(f"wrote {out / 'joint_fit.json'}, " + ", ".join(str(f) for f in files))
+            return 0
+        if what == "calibrate":
+            opts = _campaign_options(args)
+            with cp.engine(args.scheduler, args.workers, args.serial, say) as run:
+                cal = cp.calibrate(args.record, args.n, opts, run, args.seed, say, args.quiet)
+            (out / "calibration.json").write_text(json.dumps(cal.as_json(), indent=1, default=cp._jsonable))
+            png = cp.plot_calibration(cal, out)
+            if args.json:
+                print(json.dumps(cal.as_json(), default=cp._jsonable))
+                return 0
+            print(f"{'step':>4} {'candidate':<20} {'LR':>10} {'threshold':>10} {'p (bootstrap)':>14}")
+            for s in cal.steps:
+                print(f"{s['step']:>4} {s['name']:<20} {s['lr']:>10.4g} {s['threshold']:>10.4g} {s['p_value']:>14.3g}"
+                      f"  {'selected' if s['selected'] else 'not selected'}")
+            k = round(cal.false_positive_rate * (cal.n - len([f for f in cal.failed])))
+            print(f"false-positive rate of the rule under the fitted model: {cal.false_positive_rate:.3g} "
+                  f"(stated {cal.stated_rate:g} +- {cal.binomial_sigma:.2g} binomial over {cal.n} records)")
+            print(f"{'candidate':<20} {'threshold':>10} {'median LR':>10} {'90 %':>8} {'99 %':>8} {'above':>6}")
+            for name, v in cal.null.items():
+                f = lambda x: f"{x:.3g}" if x is not None else "-"  # noqa: E731
+                print(f"{name:<20} {v['threshold']:>10.4g} {f(v['median']):>10} {f(v['q90']):>8} {f(v['q99']):>8} "
+                      f"{f(v['above_threshold']):>6}")
+            if cal.failed:
+                print(f"{len(cal.failed)} bootstrap records failed: " + "; ".join(f"seed {x['seed']}: {x['message']}"
+                                                                            for x in cal.failed[:3]))
+            print(f"wrote {out / 'calibration.json'}, {png}")
+            return 0
+        if what == "detectability":
+            opts = _campaign_options(args, (args.effect,))
+            sizes = _numbers(args.sizes, "--sizes")
+            durs = _numbers(args.durations, "--durations")
+            rates = _numbers(args.rates, "--rates")
+            with cp.engine(args.scheduler, args.workers, args.serial, say) as run:
+                rows = cp.detectability(args.effect, sizes, durs, rates, args.seeds, opts, args.param, run, say,
+                                        args.quiet)
+            files = cp.write_table(rows, out, "detectability") + [cp.plot_detectability(rows, out)]
+            if args.json:
+                print(json.dumps(rows, default=cp._jsonable))
+                return 0
+            print(f"{rows[0]['param']:>12} {'length [s]':>11} {'rate [Hz]':>9} {'P(detect)':>9} {'sigma':>10} "
+                  f"{'rms error':>10}")
+            for r in rows:
+                print(f"{r['size']:>12.4g} {r['duration_s']:>11.6g} {r['fs_hz']:>9.4g} {r['detection_probability']:>9.3g} "
+                      f"{r['sigma_median']:>10.3g} {r['rms_error']:>10.3g}" + (f"  ({r['failed']} failed)" if r["failed"] else ""))
+            print("wrote " + ", ".join(str(f) for f in files))
+            return 0
+    except cp.CampaignError as err:
+        raise UserError(str(err)) from None
+    raise UserError(f"campaign {args.campaign_command!r}: allowed diagnose, fit, calibrate, detectability")
+
+
 def cmd_bench(args) -> int:
     """Benchmarks as ratios to same-run floors (peterfmu.bench); reports, never fails on timing."""
     import json
@@ -485,6 +609,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object on stdout (progress on stderr)")
     p.add_argument("--out", help="also write the JSON object to this file")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("campaign", help="many records on Dask: diagnose, a joint fit, calibrate, detectability")
+    csub = p.add_subparsers(dest="campaign_command", required=True)
+
+    def campaign_args(q, data=True):
+        _add_model_args(q)
+        q.add_argument("--out", required=True, help="folder for the tables, plots and per-record results")
+        q.add_argument("--scheduler", metavar="ADDRESS",
+                       help="a running Dask scheduler (default: $DASK_SCHEDULER_ADDRESS, else a LocalCluster)")
+        q.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: the cores)")
+        q.add_argument("--serial", action="store_true", help="no Dask: one record after the other in this process")
+        q.add_argument("--noise", default="white", metavar="KINDS", help="readout noise of the model (as in diagnose)")
+        q.add_argument("--gaps", choices=("segment", "refuse"), default="segment")
+        q.add_argument("--segment", type=float, default=None, metavar="SECONDS")
+        q.add_argument("--effect-file", action="append", help="a Python file defining Effect subclasses")
+        q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+        q.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+    q = csub.add_parser("diagnose", help="every record diagnosed in parallel: one table and plots")
+    q.add_argument("records", nargs="+", help="records: paths or globs (quoted) of .csv, .h5, .hdf5")
+    campaign_args(q)
+    q.add_argument("--candidate", action="append", help="try only these candidates (default: all)")
+    q.add_argument("--max-steps", type=int, default=4, help="most effects selected per record")
+    q.add_argument("--resume", action="store_true", help="skip the records already done in --out")
+    q.set_defaults(func=cmd_campaign)
+
+    q = csub.add_parser("fit", help="one maximum-likelihood fit across records with shared parameters")
+    q.add_argument("--joint", nargs="+", required=True, metavar="RECORDS", help="records: paths or globs")
+    q.add_argument("--shared", required=True, help="parameters common to all records, e.g. kappa_t,aniso_eps")
+    q.add_argument("--effect", action="append", help="effect in the model (also implied by a shared parameter)")
+    campaign_args(q)
+    q.set_defaults(func=cmd_campaign)
+
+    q = csub.add_parser("calibrate", help="parametric bootstrap of a record's diagnosis")
+    q.add_argument("record", help="the record (.csv, .h5, .hdf5)")
+    q.add_argument("-n", type=int, default=50, help="bootstrap records per step (default 50)")
+    q.add_argument("--seed", type=int, default=1000, help="first seed of the bootstrap records")
+    q.add_argument("--candidate", action="append", help="try only these candidates (default: all)")
+    q.add_argument("--max-steps", type=int, default=4)
+    campaign_args(q)
+    q.set_defaults(func=cmd_campaign)
+
+    q = csub.add_parser("detectability", help="detection probability and sigma over effect size x record length")
+    q.add_argument("--effect", required=True, help="the effect (a catalogue or --effect-file effect)")
+    q.add_argument("--param", help="its parameter the sizes are values of (default: its first)")
+    q.add_argument("--sizes", required=True, help="comma-separated values of the parameter")
+    q.add_argument("--durations", required=True, help="comma-separated record lengths [s]")
+    q.add_argument("--rates", default="2", help="comma-separated sample rates [Hz] (default 2)")
+    q.add_argument("--seeds", type=int, default=6, help="records per cell (default 6)")
+    campaign_args(q)
+    q.set_defaults(func=cmd_campaign)
 
     p = sub.add_parser("demo", help="main job: build, eigenfrequency tables, FMU check")
     p.add_argument("--out", default="build")

@@ -96,6 +96,11 @@ class Diagnosis:
     comparisons: list = field(default_factory=list, repr=False)
     problem: Problem = field(default=None, repr=False)
     seconds: float = 0.0
+    rejected: Step | None = None
+    """The best candidate of the step that stopped the selection (its LR below its threshold), or
+    None where the catalogue ran out or no candidate could be fitted."""
+    base: tuple = ()
+    """Candidates the baseline already holds (``diagnose(base=...)``)."""
 
     def as_json(self) -> dict:
         return {"baseline_error": self.baseline.error,
@@ -106,7 +111,8 @@ class Diagnosis:
                                 for u in self.unexplained],
                 "model": self.model, "convention": self.convention,
                 "hints": {f"{u['frequency_hz']:.6g}": u.get("hint", "") for u in self.unexplained},
-                "threshold_alpha": ALPHA, "seconds": self.seconds}
+                "rejected": self.rejected.as_dict() if self.rejected is not None else None,
+                "base": list(self.base), "threshold_alpha": ALPHA, "seconds": self.seconds}
 
 
 def threshold(k: int, n_candidates: int) -> float:
@@ -293,7 +299,7 @@ def _line_errors(cmp):
 @one_blas_thread
 def diagnose(measurement, model="single", overrides=None, names=None, max_steps: int = 4,
              progress=None, workers: int | None = None, noise: NoiseSpec | None = None,
-             segment_s: float | None = None) -> Diagnosis:
+             segment_s: float | None = None, base=()) -> Diagnosis:
     """Run the diagnosis of the module docstring on ``measurement``.
 
     Parameters
@@ -314,18 +320,34 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         Readout-noise states of the model (default: white noise and an offset per channel).
     segment_s : float, optional
         Welch segment length [s] of the spectra that find the record's lines.
+    base : sequence of str, optional
+        Candidates known to be in the record: the baseline is the model with them, fitted (their
+        parameters and the noise, as :func:`peterfmu.fitting.fit` does), and the selection goes on
+        from there (the null of the first step is that model).
     """
     t_start = time.perf_counter()
     say = progress or (lambda s: None)
+    base_c = [candidate(n, model) for n in base]
     cands = [candidate(n, model) for n in names] if names else candidates(model)  # bad names fail first
+    cands = [c for c in cands if all(c.name != b.name for b in base_c)]
     pb = Problem(measurement, model, overrides, noise, threads=workers, segment_s=segment_s)
     conv = "paper_eq1" if pb.values(()).values["paper_eq1"] else "consistent"
-    current = pb.fit()
+    if base_c:
+        effects = _merge((), [e for b in base_c for e in b.effects])
+        fit_names = tuple(dict.fromkeys(n for b in base_c for n in b.fit))
+        current = pb.fit_best(effects, fit_names, [(st, lv) for st in pb.starts(effects, fit_names)
+                                                   for lv in pb.noise_start(effects, st, every=True)])
+        if current is None:
+            raise FitError(f"no valid model at any start of the fit of the base {', '.join(base)}")
+    else:
+        current = pb.fit()
     cmp = compare_fit(pb, current)
-    baseline = Step("baseline", cmp.error, {}, current.loglike, line_errors=_line_errors(cmp))
+    baseline = Step("baseline", cmp.error, {n: float(current.parameters[n]) for n in current.names}, current.loglike,
+                    line_errors=_line_errors(cmp))
     say(f"baseline: error {baseline.error:.4g}, log L {current.loglike:.8g}")
     comparisons = [cmp]
-    singles, selected, chosen = [], [], []
+    singles, selected, chosen = [], [], list(base_c)
+    rejected = None
     remaining = list(cands)
     for step in range(max_steps):
         if not remaining:
@@ -379,6 +401,8 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         thr = threshold(len(c.fit), thr_n)
         say(f"step {step + 1}: best {c.name}, LR {lr:.4g} (threshold {thr:.3g})")
         if not lr > thr:
+            rejected = Step(c.name, float("nan"), {n: float(fit.parameters[n]) for n in fit.names}, fit.loglike,
+                            lr, thr, score=score)
             break
         # every selected parameter refitted together with the noise
         names_all = tuple(dict.fromkeys(n for cc in chosen + [c] for n in cc.fit))
@@ -406,7 +430,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         unexplained.append(u)
     singles.sort(key=lambda s: -s.lr if np.isfinite(s.lr) else np.inf)
     return Diagnosis(model, conv, baseline, singles, selected, unexplained, comparisons, pb,
-                     time.perf_counter() - t_start)
+                     time.perf_counter() - t_start, rejected, tuple(b.name for b in base_c))
 
 
 def _sigma_text(sigma) -> str:
