@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .exact import one_blas_thread
 from .model import INPUTS, OUTPUTS
 from .parameters import ParameterError
 
@@ -115,7 +116,33 @@ _PROBLEMS: dict = {}
 """Problems built in this process, by (path, options, effects): a joint fit's steps reuse them."""
 
 
+_MALLOC_TUNED = []
+
+
+def _tune_malloc():
+    """Undo, in a worker process, the fixed trim threshold Dask's nanny gives glibc
+    (``MALLOC_TRIM_THRESHOLD_=65536``, to hand memory back to the OS). A fixed threshold also
+    switches off glibc's dynamic mmap threshold, so every array above 128 KB (a record's
+    innovations, the filter's stores) is a fresh mmap and its pages are faulted in anew: a
+    diagnosis of 2 h at 4 Hz ran 20-25 % slower in a worker than in a plain process. The mmap
+    threshold is set to the dynamic one's ceiling (32 MiB) and the trim threshold to twice that,
+    as glibc's own adjustment would; larger arrays still go back to the OS when freed. Once per
+    process, only where that variable is set; nothing where the C library is not glibc."""
+    if _MALLOC_TUNED or os.environ.get("MALLOC_TRIM_THRESHOLD_") is None:
+        return  # (a plain process keeps glibc's dynamic thresholds)
+    _MALLOC_TUNED.append(True)
+    try:
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6")
+        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+        libc.mallopt(M_MMAP_THRESHOLD, 32 << 20)
+        libc.mallopt(M_TRIM_THRESHOLD, 64 << 20)
+    except (OSError, AttributeError):
+        pass
+
+
 def _load_effects(opts: Options):
+    _tune_malloc()
     from .effects import load_effect_file
     for f in opts.effect_files:
         load_effect_file(f)
@@ -175,7 +202,10 @@ class OnDask:
 def engine(scheduler: str | None = None, workers: int | None = None, serial: bool = False, say=None):
     """Where a campaign's tasks run: ``serial`` in this process; else the Dask scheduler at
     ``scheduler`` (or ``$DASK_SCHEDULER_ADDRESS``); else a LocalCluster of ``workers``
-    single-threaded processes (default: the cores available). Says the dashboard's address."""
+    single-threaded processes (default: the cores available). Says the dashboard's address.
+
+    Worker processes are spawned, so a script that opens a LocalCluster must do it under
+    ``if __name__ == "__main__":`` (the spawned workers import the script's main module)."""
     say = say or (lambda s: None)
     if serial:
         yield Serial()
@@ -183,7 +213,7 @@ def engine(scheduler: str | None = None, workers: int | None = None, serial: boo
     try:
         from distributed import Client, LocalCluster
     except ImportError:
-        raise CampaignError("campaigns run on Dask, which is not installed: pip install 'peterfmu[campaign]' "
+        raise CampaignError("campaigns run on Dask, which is not installed: pip install 'dask[distributed]' "
                             "(or --serial)") from None
     address = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
     if address:
@@ -198,9 +228,13 @@ def engine(scheduler: str | None = None, workers: int | None = None, serial: boo
     n = workers or max(1, len(os.sched_getaffinity(0)))
     if n < 1:
         raise CampaignError(f"--workers {workers!r}: allowed 1 or more")
+    import dask
     env = {v: "1" for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                      silence_logs=40, env=env) as cluster, Client(cluster) as client:
+    # (each worker holds only the record it runs: records take minutes, so the last ones go to
+    # whichever worker frees first instead of waiting in another's queue)
+    with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}), \
+            LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                         silence_logs=40, env=env) as cluster, Client(cluster) as client:
         say(f"Dask LocalCluster of {n} worker(s), dashboard {client.dashboard_link}")
         yield OnDask(client)
 
@@ -260,6 +294,7 @@ def write_table(rows: list[dict], out: Path, stem: str) -> list[Path]:
 
 
 # -- 1. every record diagnosed ---------------------------------------------------------------------
+@one_blas_thread
 def diagnose_record(path: str, opts: Options) -> dict:
     """The diagnosis of one record as {"row": the table's row, "diagnosis": its JSON}; a record that
     cannot be read or diagnosed gives a row with ``status`` "failed" and the one-line reason."""
@@ -413,6 +448,7 @@ def _fit_point(pb, effects, names, params, levels, loglike):
     return ExactFit(tuple(effects), dict(params), tuple(names), dict(levels), float(loglike), len(names))
 
 
+@one_blas_thread
 def record_own_fit(path: str, opts: Options, effects, names) -> dict:
     """One record's own maximum-likelihood fit of ``names`` (and its noise): the values, the
     levels, log L, the covariance of ``names`` (observed information, noise included) and their
@@ -433,6 +469,7 @@ def record_own_fit(path: str, opts: Options, effects, names) -> dict:
         return {"failed": one_line(err)}
 
 
+@one_blas_thread
 def record_profile(path: str, opts: Options, effects, shared: dict, own, params: dict, levels: dict,
                    steps: dict, want_cov: bool = False) -> dict:
     """One record's profile log-likelihood at the shared values ``shared``: its own parameters
@@ -638,6 +675,7 @@ def _margin(d) -> float:
     return float(s.lr - s.threshold) if s is not None else -math.inf
 
 
+@one_blas_thread
 def calibrate_start(path: str, opts: Options) -> dict:
     """The diagnosis of the record to calibrate, with the model of each of its steps."""
     from .diagnose import diagnose
@@ -661,6 +699,7 @@ def calibrate_start(path: str, opts: Options) -> dict:
             "duration": m.duration, "fs": m.fs, "channels": list(m.channels)}
 
 
+@one_blas_thread
 def bootstrap_record(spec: dict, opts: Options, duration: float, fs: float, channels, seed: int) -> dict:
     """One synthetic record of the model ``spec`` diagnosed one step on from that model: the
     rule's margin and every candidate's likelihood ratio."""
@@ -728,7 +767,8 @@ def calibrate(path: str, n: int = 50, opts: Options = Options(), run=None, seed:
     if not (isinstance(n, int) and n >= 1):
         raise CampaignError(f"-n {n!r}: allowed a whole number of bootstrap records >= 1")
     run = run or Serial()
-    [(_, start)] = list(Serial().run(calibrate_start, [(path, opts)]))
+    say(f"diagnosing {path} ...")
+    [(_, start)] = list(run.run(calibrate_start, [(path, opts)]))
     if "failed" in start:
         raise CampaignError(f"{path}: {start['failed']}")
     obs = start["observed"]
@@ -788,6 +828,7 @@ def plot_calibration(cal: Calibration, out: Path) -> Path:
 
 
 # -- 4. how large, how long ------------------------------------------------------------------------
+@one_blas_thread
 def detect_record(opts: Options, effect: str, param: str, size: float, duration: float, fs: float,
                   seed: int, n_candidates: int) -> dict:
     """One synthetic record with ``effect`` at ``param = size``: the likelihood-ratio test of the
@@ -894,8 +935,9 @@ def plot_detectability(rows, out: Path) -> Path:
             ax.set_ylabel(rows[0]["param"])
             ax.set_title(f"{title}, {fs:g} Hz")
             for (i, j), v in np.ndenumerate(M):
-                if np.isfinite(v):
-                    ax.text(j, i, f"{v:.2g}", ha="center", va="center", color="w", fontsize=8)
+                if np.isfinite(v):  # (dark text on the bright end of the map)
+                    ax.text(j, i, f"{v:.2g}", ha="center", va="center", fontsize=8,
+                            color="k" if im.norm(v) > 0.6 else "w")
             fig.colorbar(im, ax=ax)
     fig.suptitle(f"{rows[0]['effect']}: where detectability ends")
     fig.tight_layout()

@@ -397,13 +397,13 @@ def cmd_campaign(args) -> int:
             if args.json:
                 print(json.dumps({"rows": res.rows, "files": [str(f) for f in res.files]}, default=cp._jsonable))
                 return 0
-            print(f"{'record':<40} {'status':<7} {'selected':<36} {'error':>10} {'s':>7}")
+            print(f"{'record':<28} {'status':<7} {'selected':<30} error")
             for r in res.rows:
                 if r["status"] == "ok":
-                    print(f"{r['record'][-40:]:<40} {'ok':<7} {r['selected'] or '-':<36} "
-                          f"{r['baseline_error']:.4g} -> {r['final_error']:.4g} {r.get('seconds', 0):7.1f}")
+                    print(f"{r['record'][-28:]:<28} {'ok':<7} {r['selected'] or '-':<30} "
+                          f"{r['baseline_error']:.4g} -> {r['final_error']:.4g}")
                 else:
-                    print(f"{r['record'][-40:]:<40} failed  {r['message']}")
+                    print(f"{r['record'][-28:]:<28} failed  {r['message']}")
             print("wrote " + ", ".join(str(f) for f in res.files) + f" and {out / 'records'}/"
                   + (f" ({res.resumed} records resumed)" if res.resumed else ""))
             return 0
@@ -443,7 +443,6 @@ def cmd_campaign(args) -> int:
             for s in cal.steps:
                 print(f"{s['step']:>4} {s['name']:<20} {s['lr']:>10.4g} {s['threshold']:>10.4g} {s['p_value']:>14.3g}"
                       f"  {'selected' if s['selected'] else 'not selected'}")
-            k = round(cal.false_positive_rate * (cal.n - len([f for f in cal.failed])))
             print(f"false-positive rate of the rule under the fitted model: {cal.false_positive_rate:.3g} "
                   f"(stated {cal.stated_rate:g} +- {cal.binomial_sigma:.2g} binomial over {cal.n} records)")
             print(f"{'candidate':<20} {'threshold':>10} {'median LR':>10} {'90 %':>8} {'99 %':>8} {'above':>6}")
