@@ -394,7 +394,10 @@ def plot_campaign(rows, out: Path) -> list[Path]:
             ax.errorbar(xs[has], v[has], yerr=np.where(np.isfinite(s[has]), s[has], 0.0), fmt="o", ms=3, capsize=2)
             ax.set_ylabel(n)
             ax.grid(alpha=0.3)
-        axes[-1, 0].set_xlabel("record start time [s]" if by_time else "record (in path order)")
+        axes[-1, 0].set_xlabel("record start time [s]" if by_time else "record (in path order, from 0)")
+        if not by_time:
+            from matplotlib.ticker import MaxNLocator
+            axes[-1, 0].xaxis.set_major_locator(MaxNLocator(integer=True))
         fig.suptitle("fitted parameters per record (selected effects only; bars: 1 sigma)")
         fig.tight_layout()
         files.append(out / "parameters.png")
