@@ -318,7 +318,7 @@ def campaign(quick: bool, workdir: Path, progress=print) -> dict:
     t0 = time.perf_counter()
     serial = cp.diagnose_campaign(paths, workdir / "serial", quiet=True)
     t_serial = time.perf_counter() - t0
-    progress(f"  {n} records of {duration / 3600:g} h at {fs:g} Hz, one after the other on one core: {t_serial:.1f} s")
+    progress(f"  {n} records of {duration / 60:g} min at {fs:g} Hz, one after the other on one core: {t_serial:.1f} s")
     t0 = time.perf_counter()
     for p in paths:
         diagnose(read_measurement(p))
@@ -331,10 +331,16 @@ def campaign(quick: bool, workdir: Path, progress=print) -> dict:
     t_cluster = time.perf_counter() - t0
     same = [{k: v for k, v in r.items() if k != "seconds"} for r in par.rows] == \
            [{k: v for k, v in r.items() if k != "seconds"} for r in serial.rows]
+    # (the records' own times summed: whether the excess over serial / workers is in the records or
+    # in the scheduling)
+    task_serial = sum(r.get("seconds", 0.0) for r in serial.rows)
+    task_cluster = sum(r.get("seconds", 0.0) for r in par.rows)
     progress(f"  on a LocalCluster of {workers} workers (its start included): {t_cluster:.1f} s, "
              f"{t_cluster / t_serial:.2f} x the serial time, {t_cluster / t_threads:.2f} x diagnose's own threads; "
-             f"rows {'equal' if same else 'DIFFERENT'} to the serial ones")
+             f"rows {'equal' if same else 'DIFFERENT'} to the serial ones; the records' own times summed "
+             f"{task_cluster:.1f} s on the cluster, {task_serial:.1f} s serially")
     return {"records": n, "duration_s": duration, "fs_hz": fs, "workers": workers, "serial_s": t_serial,
+            "serial_task_sum_s": task_serial, "cluster_task_sum_s": task_cluster,
             "serial_threads_s": t_threads, "cluster_s": t_cluster, "ratio_to_serial": t_cluster / t_serial,
             "ratio_to_serial_threads": t_cluster / t_threads, "rows_equal": same,
             "selected": [r["selected"] for r in par.rows]}
