@@ -180,3 +180,35 @@ def test_campaign_diagnose_cli_writes_the_table_and_prints_each_record(records, 
     assert os.path.basename(paths[0]) in out and "campaign.parquet" in out
     saved = json.loads(next((tmp_path / "records").glob("*.json")).read_text())
     assert saved["row"]["status"] == "ok" and saved["diagnosis"]["baseline_error"] > 0
+
+
+
+
+_SHADOWED = """
+import sys
+from peterfmu import campaign as cp
+sys.path.insert(0, sys.argv[1])  # (the real package is imported: only spawned workers see the copy)
+if __name__ == "__main__":
+    with cp.engine(workers=1) as run:
+        res = cp.diagnose_campaign([sys.argv[2]], sys.argv[3], run=run, quiet=True)
+    print(res.rows[0]["status"])
+"""
+
+
+def test_workers_import_the_package_even_where_a_bundled_copy_comes_first_on_sys_path(records, tmp_path):
+    """fmpy running a pythonfmu FMU in this interpreter puts the FMU's copy of the model (no tools in
+    it) on sys.path, and spawned workers take the driver's sys.path: here a stand-in copy first on
+    it (the bench runs the FMUs before its campaign). In a child process with a time limit: workers
+    that cannot start make LocalCluster retry them."""
+    import subprocess
+    import sys
+    fake = tmp_path / "bundled"
+    (fake / "peterfmu").mkdir(parents=True)
+    (fake / "peterfmu" / "__init__.py").write_text("")
+    _, paths = records
+    try:
+        got = subprocess.run([sys.executable, "-c", _SHADOWED, str(fake), paths[0], str(tmp_path / "out")],
+                             capture_output=True, text=True, timeout=180)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the campaign did not finish in 180 s: its workers could not start")
+    assert got.stdout.strip().splitlines()[-1:] == ["ok"], got.stderr[-2000:]

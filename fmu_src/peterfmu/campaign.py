@@ -211,7 +211,7 @@ def engine(scheduler: str | None = None, workers: int | None = None, serial: boo
         yield Serial()
         return
     try:
-        from distributed import Client, LocalCluster
+        from distributed import Client
     except ImportError:
         raise CampaignError("campaigns run on Dask, which is not installed: pip install 'dask[distributed]' "
                             "(or --serial)") from None
@@ -228,8 +228,21 @@ def engine(scheduler: str | None = None, workers: int | None = None, serial: boo
     n = workers or max(1, len(os.sched_getaffinity(0)))
     if n < 1:
         raise CampaignError(f"--workers {workers!r}: allowed 1 or more")
-    import dask
     env = {v: "1" for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    # spawned workers take this process's sys.path: where an FMU ran in it (fmpy loads a pythonfmu
+    # FMU's bundled copy of the model, without the tools), that copy would shadow the package the
+    # workers need, so the package's own folder goes first while the cluster runs (restarts too)
+    root = str(Path(__file__).resolve().parents[1])
+    sys.path.insert(0, root)
+    try:
+        yield from _local_cluster(n, env, say)
+    finally:
+        sys.path.remove(root)
+
+
+def _local_cluster(n, env, say):
+    import dask
+    from distributed import Client, LocalCluster
     # (each worker holds only the record it runs: records take minutes, so the last ones go to
     # whichever worker frees first instead of waiting in another's queue)
     with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}), \
