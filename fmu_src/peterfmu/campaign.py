@@ -459,7 +459,7 @@ def joint_names(shared, model: str, effects=()) -> tuple[tuple, tuple]:
     return eff, own
 
 
-def _fit_point(pb, effects, names, params, levels, loglike):
+def _fit_point(effects, names, params, levels, loglike):
     from .exact import ExactFit
     return ExactFit(tuple(effects), dict(params), tuple(names), dict(levels), float(loglike), len(names))
 
@@ -511,7 +511,7 @@ def record_profile(path: str, opts: Options, effects, shared: dict, own, params:
                "levels": dict(f.levels)}
         if want_cov:
             names = tuple(shared) + tuple(own)
-            cov = pb.covariance(_fit_point(pb, effects, names, p, f.levels, f.loglike), sandwich=False)
+            cov = pb.covariance(_fit_point(effects, names, p, f.levels, f.loglike), sandwich=False)
             k = len(shared)
             block = cov.observed[:k, :k]
             out["info"] = np.linalg.inv(block).tolist() if np.all(np.isfinite(block)) else None
@@ -727,7 +727,7 @@ def bootstrap_record(spec: dict, opts: Options, duration: float, fs: float, chan
         syn = synthesize(opts.model, spec["params"], resolve(spec["effects"]), duration=duration, fs=fs, seed=seed,
                          force_asd=tuple(spec["force_asd"]), sensor_asd=tuple(spec["sensor_asd"]))
         m = as_measurement(syn, channels, path=f"<bootstrap seed {seed}>")
-        d = diagnose(m, opts.model, {k: v for k, v in opts.fixed.items()}, names=list(opts.candidates) or None,
+        d = diagnose(m, opts.model, opts.fixed, names=list(opts.candidates) or None,
                      max_steps=1, workers=1, base=spec["base"], segment_s=opts.segment_s)
     except Exception as err:  # noqa: BLE001
         return {"failed": one_line(err), "seed": seed}
