@@ -212,3 +212,26 @@ def test_workers_import_the_package_even_where_a_bundled_copy_comes_first_on_sys
     except subprocess.TimeoutExpired:
         pytest.fail("the campaign did not finish in 180 s: its workers could not start")
     assert got.stdout.strip().splitlines()[-1:] == ["ok"], got.stderr[-2000:]
+
+
+def test_a_campaign_on_records_of_an_independent_truth_model_finds_and_joins_their_anisotropy(tmp_path):
+    """Three records of the hand-written truth (tests/truth.py, apart from peterfmu's model: forces
+    at the cube centre, a ringing start, a random-walk drift in every channel, gaps; 20 min at 2 Hz,
+    seeds 7-9, anisotropy 0.015 along 0.4 rad), drifts modelled: every record names
+    swing_anisotropy first with eps within 3 sigma of the truth; the joint fit's eps and alpha are
+    within 3 sigma of it, its sigmas (sum sigma_r^-2)^-1/2 of the records' own within 10 %, and
+    the records agree (consistency p above 1e-3)."""
+    from truth import truth_record, write_hdf5
+    paths = [write_hdf5(truth_record(duration=1200.0, seed=s, red=False), tmp_path / f"t{s}.h5") for s in (7, 8, 9)]
+    opts = cp.Options(noise="drift", candidates=("swing_anisotropy", "sensor_crosstalk", "kappa_t", "damping"))
+    res = cp.diagnose_campaign(paths, tmp_path / "diag", opts, quiet=True)
+    for r in res.rows:
+        assert r["status"] == "ok", r
+        assert r["selected"].split(",")[0] == "swing_anisotropy", r
+        assert abs(r["aniso_eps"] - 0.015) < 3 * r["aniso_eps_sigma"], r
+    jf = cp.joint_fit(paths, ("aniso_eps", "aniso_alpha"), opts, quiet=True)
+    for n, truth in (("aniso_eps", 0.015), ("aniso_alpha", 0.4)):
+        own = np.array([r[f"{n}_sigma"] for r in jf.records])
+        assert jf.sigmas[n] == pytest.approx(np.sum(own ** -2.0) ** -0.5, rel=0.10)
+        assert abs(jf.values[n] - truth) < 3 * jf.sigmas[n]
+    assert jf.p_consistency > 1e-3

@@ -5,16 +5,15 @@ import math
 
 import numpy as np
 import pytest
-from scipy.linalg import expm
 
 from peterfmu.diagnose import diagnose
 from peterfmu.effects import resolve
 from peterfmu.exact import NoiseSpec, Problem, identifiable_inputs
 from peterfmu.fitting import fit
-from peterfmu.measurement import Measurement
-from peterfmu.model import OUTPUTS, assemble
+from peterfmu.model import assemble
 from peterfmu.residuals import compare_fit
 from peterfmu.synth import as_measurement, synthesize
+from truth import truth_record
 
 RING = {"theta_start": 1e-5, "eta_start": -5e-6, "phi_start": 1e-4}
 """A ringing start (rad): the lines carry a coherent part through the whole record."""
@@ -173,66 +172,6 @@ def test_double_pendulum_anisotropy_is_found():
     assert abs(s.parameters["aniso_eps"] - 0.02) < 3 * s.sigmas["aniso_eps"]
 
 
-def truth_record(duration=7200.0, fs=2.0, seed=7, eps=0.015, alpha=0.4, red=True, drift=True, gaps=True):
-    """A record of the 1-DoF pendulum written here from the physics, not from peterfmu's assembly:
-    the swing as two oscillators along the principal axes of an anisotropic stiffness (the stiff one
-    along w = (sin alpha, -cos alpha) in (theta, eta), omega^2 (1 + eps)), the torsion and the bounce,
-    driven by white forces at the cube centre and a torque about the fibre, started ringing; the
-    readout x = -l_c eta, y = l_c theta, z = -delta with white noise, AR(1) readout noise (a 0.01 Hz
-    corner) and a random-walk drift per channel, and two gaps."""
-    rng = np.random.default_rng(seed)
-    m, I11, I33, l0, l1, kt, kb, g = 0.106, 2.76e-4, 3.71e-5, 0.65, 0.11, 6.77e-9, 299.6, 9.81
-    lcm = l0 + l1
-    Isw = I11 + m * lcm ** 2
-    ws2 = m * g * lcm / Isw
-    T = 1.0 / fs
-    n = int(duration * fs)
-    w = np.array([math.sin(alpha), -math.cos(alpha)])
-    u = np.array([math.cos(alpha), math.sin(alpha)])
-    # oscillators: (inertia, stiffness, start amplitude)
-    osc = [(Isw, ws2 * Isw * (1 + eps), 1e-5), (Isw, ws2 * Isw, 8e-6), (I33, kt, 1e-4), (m, kb, 0.0)]
-    Fasd, tasd = 3e-10, 1e-13
-    coords = np.zeros((n, 4))
-    for j, (inert, k, a0) in enumerate(osc):
-        A = np.array([[0.0, 1.0], [-k / inert, 0.0]])
-        Ad = expm(A * T)
-        # white generalized force (two-sided PSD q) over a sample: Q = int e^{As} b b' e^{A's} ds q
-        lever = lcm if j < 2 else 1.0
-        q = (Fasd * lever) ** 2 / 2 if j < 2 else ((tasd ** 2 / 2) if j == 2 else (3e-9) ** 2 / 2)
-        M = np.zeros((4, 4))
-        M[:2, :2] = -A * T
-        M[:2, 2:] = np.outer([0, 1 / inert], [0, 1 / inert]) * q * T
-        M[2:, 2:] = A.T * T
-        E = expm(M)
-        Qd = E[2:, 2:].T @ E[:2, 2:]
-        L = np.linalg.cholesky(0.5 * (Qd + Qd.T) + 1e-40 * np.eye(2))
-        x = np.array([a0, 0.0])
-        for i in range(n):
-            coords[i, j] = x[0]
-            x = Ad @ x + L @ rng.standard_normal(2)
-    qw, qu = coords[:, 0], coords[:, 1]
-    theta = qw * w[0] + qu * u[0]
-    eta = qw * w[1] + qu * u[1]
-    ch = np.column_stack([-lcm * eta, lcm * theta, -coords[:, 3], theta, eta, coords[:, 2]])
-    white = np.array([1e-9] * 3 + [1e-8] * 3) * math.sqrt(fs / 2)
-    ch = ch + rng.standard_normal(ch.shape) * white
-    if red:
-        a = math.exp(-2 * math.pi * 0.01 * T)
-        e = np.zeros(6)
-        for i in range(n):
-            e = a * e + rng.standard_normal(6) * white * 0.5
-            ch[i] += e
-    if drift:
-        ch += np.cumsum(rng.standard_normal(ch.shape) * white * 0.002, axis=0) + rng.standard_normal(6) * white * 10
-    if gaps:
-        ch[n // 4:n // 4 + 100] = np.nan
-        ch[n // 2:n // 2 + 30, 3] = np.nan
-    ok = np.isfinite(ch).all(axis=1)
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(int), [0]])))
-    segs = [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
-    return Measurement("<truth>", fs, 0.0, {c: ch[:, i] for i, c in enumerate(OUTPUTS)}, segs)
-
-
 def test_a_record_of_an_independent_truth_model_with_drifts_and_gaps():
     """The hand-written truth of :func:`truth_record` (20 min at 2 Hz, the doublet split by 4.3 mHz,
     five bins; anisotropy 0.015 along 0.4 rad, forces at the cube centre, a ringing start, a
@@ -351,6 +290,76 @@ def test_a_noise_fit_of_a_model_lacking_the_doublet_keeps_the_better_of_its_star
     alone = [pb.fit(levels=st).loglike for st in pb.noise_start((), {}, every=True)]
     assert max(alone) - min(alone) > 1e3  # (the claim's premise: the starts lead to different optima)
     assert pb.fit().loglike >= max(alone) - 1e-6
+
+
+def test_a_fit_from_grid_starts_reaches_the_whole_records_best_optimum_through_its_piece():
+    """On a record three pieces long (1.5 h at 4 Hz, the bench's record with a hidden anisotropy),
+    the anisotropy's fit with the noise held, from its three grid starts, chooses its basin on the
+    first half hour and polishes that optimum alone on the whole record: log L at least that of
+    fitting every start on the whole record (less 0.01, the optimizer's tolerance), with at most
+    60 % of those evaluations. The noise's own starts are fitted on the whole record: on this
+    record the piece ranks their optima the other way (by 936; the whole record by 183)."""
+    from peterfmu.bench import _record
+    m = as_measurement(_record(5400.0, 4.0))
+    direct = Problem(m, "single")
+    direct.piece = None
+    pb = Problem(m, "single")
+    assert pb.piece is not None and pb.piece.m.duration == pytest.approx(1800.0)
+    null = direct.fit()
+    names = ("aniso_eps", "aniso_alpha")
+    starts = [({**null.parameters, **st}, null.levels)
+              for st in pb.starts(("swing_anisotropy",), names, null.parameters)]
+    assert len(starts) == 3
+    a = direct.fit_best(("swing_anisotropy",), names, starts, free_noise=False)
+    b = pb.fit_best(("swing_anisotropy",), names, starts, free_noise=False)
+    assert b.loglike >= a.loglike - 0.01
+    assert b.evaluations <= 0.6 * a.evaluations
+    noise = pb.fit()  # (the noise's starts: whole record, so the same as fitting them directly)
+    assert noise.loglike == pytest.approx(null.loglike, abs=1e-9)
+    assert Problem(record(duration=5000.0)).piece is None  # (shorter than three pieces: none)
+
+
+def test_a_joint_fit_after_a_model_that_explains_every_line_needs_no_spectral_starts():
+    """Once the anisotropy is in the model (1 h at 4 Hz, the bench's record: no line left
+    unexplained), the noise has one optimum near the current levels: the damping candidate's joint
+    fit from its noise-held levels alone ends where the fit from those and both spectral starts
+    ends (log L within 0.01, the optimizer's tolerance), in at most half the evaluations."""
+    from peterfmu.bench import _record
+    from peterfmu.candidates import candidate
+    from peterfmu.diagnose import _full_fit, _held_fit, _merge
+    pb = Problem(as_measurement(_record(3600.0, 4.0)), "single")
+    null = pb.fit()
+    names = ("aniso_eps", "aniso_alpha")
+    held = _held_fit(pb, ("swing_anisotropy",), names, null.parameters,
+                     pb.starts(("swing_anisotropy",), names, null.parameters), null.levels)
+    current = _full_fit(pb, held)
+    assert compare_fit(pb, current).unexplained == []  # (the claim's premise)
+    c = candidate("damping", "single")
+    effects = _merge(current.effects, c.effects)
+    f = _held_fit(pb, effects, c.fit, current.parameters, pb.starts(effects, c.fit, current.parameters),
+                  current.levels)
+    n0 = pb.evaluations
+    every = _full_fit(pb, f, lacking=True)
+    n1 = pb.evaluations
+    pb._memo.clear()  # (the points the first fit evaluated are not remembered for the second)
+    alone = _full_fit(pb, f, lacking=False)
+    n2 = pb.evaluations
+    assert alone.loglike == pytest.approx(every.loglike, abs=0.01)
+    assert n2 - n1 <= 0.5 * (n1 - n0)
+
+
+def test_a_point_evaluated_again_costs_no_evaluation_and_gives_the_same_value():
+    """Problem.evaluate remembers its values: the same point again gives the same log L (to the
+    bit: tolerance 0) without a run of the filter; another point, or one with the per-sample
+    records asked for, runs it."""
+    pb = Problem(record(duration=600.0, fs=2.0, seed=5))
+    levels = pb.noise_start()
+    a = pb.evaluate((), {}, levels).value
+    n = pb.evaluations
+    assert pb.evaluate((), {}, dict(levels)).value == a and pb.evaluations == n
+    pb.evaluate((), {"kappa_t": 1.01 * pb.values(()).values["kappa_t"]}, levels)
+    pb.evaluate((), {}, levels, keep=True)
+    assert pb.evaluations == n + 2
 
 
 def test_fits_side_by_side_give_the_fits_one_after_the_other():

@@ -472,8 +472,7 @@ def record_own_fit(path: str, opts: Options, effects, names) -> dict:
     try:
         pb = _problem(path, opts)
         effects = tuple(effects)
-        best = pb.fit_best(effects, tuple(names), [(st, lv) for st in pb.starts(effects, names)
-                                                  for lv in pb.noise_start(effects, st, every=True)])
+        best = pb.fit_everything(effects, tuple(names))
         if best is None:
             raise ValueError(f"no valid model at any start of the fit of {', '.join(names)}")
         cov = pb.covariance(best, sandwich=False)
@@ -535,7 +534,7 @@ class JointFit:
     loglike : float
         The sum of the records' log L at the joint estimate (each maximised over its own parameters).
     separate_loglike : float
-        The sum at every record's own estimate.
+        The sum of the records' own optima (each at least its log L at the joint estimate).
     lr_consistency, dof, p_consistency : float
         The likelihood ratio of separate values against one shared value, its degrees of freedom
         k (R - 1) and its chi-square p-value: small where the records disagree.
@@ -652,7 +651,10 @@ def joint_fit(patterns, shared, opts: Options = Options(), effects=(), run=None,
         corr = np.clip(cov / np.outer(sig, sig), -1.0, 1.0)
     np.fill_diagonal(corr, 1.0)
     ll_fin = sum(fin[p]["loglike"] for p in good if "failed" not in fin[p])
-    sep = sum(first[p]["loglike"] for p in good)
+    # (a record's own optimum is at least its log L at the joint value: where the profile there is
+    # higher, the own fit stopped short of its optimum, and the higher value is the better estimate)
+    own_ll = {p: max(first[p]["loglike"], fin[p].get("loglike", -np.inf)) for p in good}
+    sep = sum(own_ll.values())
     lr = max(2.0 * (sep - ll_fin), 0.0)
     dof = k * (len(good) - 1)
     records = []
@@ -662,7 +664,7 @@ def joint_fit(patterns, shared, opts: Options = Options(), effects=(), run=None,
             records.append({"record": p, "status": "failed", "message": r.get("failed", "its own fit has no sigma")})
             continue
         own_sig = np.sqrt(np.clip(np.diag(np.array(r["cov"])), 0.0, None))
-        row = {"record": p, "status": "ok", "message": "", "loglike_own": r["loglike"],
+        row = {"record": p, "status": "ok", "message": "", "loglike_own": own_ll[p],
                "loglike_joint": fin[p].get("loglike", float("nan"))}
         for n, s in zip(shared, own_sig):
             row[n] = r["parameters"][n]

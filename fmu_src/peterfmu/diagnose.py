@@ -6,7 +6,8 @@
    nominal parameter, :mod:`peterfmu.candidates`): its score statistic at the current model, then a
    fit of its own parameters with the noise held (from its defaults and, where its parameters move
    lines, from starts that put the model's modes on the record's lines); the best few of those
-   (:data:`FULL_FITS`) are fitted again with every noise level free, and so is the candidate that
+   (:data:`FULL_FITS`) are fitted again with every noise level free (from the spectral starts too
+   where the current model leaves a line unexplained), and so is the candidate that
    gains most with the noise held at the record's spectral levels for the current model (where no
    level has been bent to make up for a missing effect), where that gain passes its threshold.
 3. Forward selection: the candidate with the largest likelihood ratio ``LR = 2 (l_new - l_old)`` of
@@ -267,14 +268,18 @@ def _spectral(pb, current):
         return None
 
 
-def _full_fit(pb, f):
-    """``f`` fitted again with every noise level free, from its own levels and from both of the
+def _full_fit(pb, f, lacking: bool = True):
+    """``f`` fitted again with every noise level free, from its own levels and, where the model
+    before it ``lacking`` a line the record has (one it left unexplained), also from both of the
     record's spectral starts for its model (:meth:`peterfmu.exact.Problem.noise_start`: a model
     that lacked a line left some levels at the ends of their ranges; the joint fit from there can
     stay in a worse optimum, and from each spectral start in another one): the best, never below
-    ``f``."""
-    g = pb.fit_best(f.effects, f.names, [(f.parameters, lv) for lv in
-                                         [f.levels] + pb.noise_start(f.effects, f.parameters, every=True)])
+    ``f``. Where the model before explained every line, its noise has the one optimum near its
+    levels, which ``f`` holds (on the bench's 2 h, 25 Hz record all three starts of the second
+    step's candidates end within 0.01 of each other, the spectral ones after 10 to 60 iterations
+    instead of 2)."""
+    starts = [f.levels] + (pb.noise_start(f.effects, f.parameters, every=True) if lacking else [])
+    g = pb.fit_best(f.effects, f.names, [(f.parameters, lv) for lv in starts])
     return g if g is not None and g.loglike > f.loglike else f
 
 
@@ -335,8 +340,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
     if base_c:
         effects = _merge((), [e for b in base_c for e in b.effects])
         fit_names = tuple(dict.fromkeys(n for b in base_c for n in b.fit))
-        current = pb.fit_best(effects, fit_names, [(st, lv) for st in pb.starts(effects, fit_names)
-                                                   for lv in pb.noise_start(effects, st, every=True)])
+        current = pb.fit_everything(effects, fit_names)
         if current is None:
             raise FitError(f"no valid model at any start of the fit of the base {', '.join(base)}")
     else:
@@ -378,8 +382,9 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
                 and spec_lr[lead[0].name] > threshold(len(lead[0].fit), thr_n)):
             picked.append(lead)
         full = []
+        lacking = bool(comparisons[-1].unexplained)
         for c, ll, score, f in picked:
-            g = _full_fit(pb, f)
+            g = _full_fit(pb, f, lacking)
             full.append((c, g.loglike, score, g))
             say(f"  {c.name}: LR {2 * (g.loglike - current.loglike):.4g} (noise free)")
         if step == 0:  # the candidates table: each alone on the baseline
@@ -407,7 +412,7 @@ def diagnose(measurement, model="single", overrides=None, names=None, max_steps:
         # every selected parameter refitted together with the noise
         names_all = tuple(dict.fromkeys(n for cc in chosen + [c] for n in cc.fit))
         if names_all != tuple(fit.names):
-            fit = _full_fit(pb, replace(fit, names=names_all))
+            fit = _full_fit(pb, replace(fit, names=names_all))  # (every start: the next step's null)
         cmp = compare_fit(pb, fit)
         chosen.append(c)
         tied = [t[0].name for t in full if t[0] is not c and t[1] > fit.loglike - TIE_LOGLIKE]

@@ -17,8 +17,10 @@ one sensor level is held as the reference during the search, and the levels are 
 scale applied. The optimizer is L-BFGS-B on parameters measured in units of their own standard
 error (a diagonal curvature probe at the start sets them), with forward-difference gradients
 evaluated in threads (the C loop releases the GIL); a step's candidates are fitted side by side
-instead (:meth:`Problem.map`). A sensor level's range starts at
-:data:`SENSOR_FLOOR`.
+instead (:meth:`Problem.map`). A fit of the physical parameters from several starts, the noise
+held, fits each on a piece of a long record first and only the best piece optimum on the whole
+record (:meth:`Problem.fit_best`). A sensor
+level's range starts at :data:`SENSOR_FLOOR`.
 
 Uncertainties: the observed information (central-difference Hessian of log L in all free
 parameters, every noise level included, at the optimum) and the sandwich covariance
@@ -40,6 +42,7 @@ from scipy.optimize import minimize, nnls
 
 from . import kalman
 from .effects import resolve, user_rows
+from .measurement import Measurement
 from .model import INPUTS, OUTPUTS, assemble
 from .parameters import ParameterError, Values
 
@@ -49,6 +52,19 @@ LEVEL_RANGE = 1e3
 
 SENSOR_FLOOR = 1e-6
 """The lowest white sensor noise a fit may reach, as a fraction of the channel's spread per sample."""
+
+MEMO_SIZE = 20_000
+"""Evaluations of log L a problem remembers (:meth:`Problem.evaluate`), about 2 MB."""
+
+PIECE_S = 1800.0
+"""Shortest piece of a record [s] on which a fit from several starts, the noise held, finds its basin
+(:meth:`Problem.fit_best`); the piece is also at least :data:`PIECE_SHARE` of the record."""
+PIECE_SHARE = 1 / 8
+"""Least share of the record in the piece: its resolution is then that of the record's Welch
+segments (eight per record), which place the starts' lines."""
+PIECE_MARGIN = 10.0
+"""Log-likelihood on the piece within which a second optimum of the starts is polished on the
+whole record too (further below, the whole record ranks them as the piece does)."""
 
 
 INVALID = (ParameterError, np.linalg.LinAlgError, FloatingPointError, ValueError, OverflowError)
@@ -329,7 +345,9 @@ class Problem:
         self.reference = f"sensor_{self.channels[0]}"
         self.threads = threads or max(1, min(len(os.sched_getaffinity(0)), 8))
         self._local = threading.local()
+        self._memo = {}
         self.evaluations = 0
+        """Evaluations of log L on the whole record (those on :attr:`piece` are its own)."""
         self._spectra = None
         self.segment_s = segment_s
         if segment_s is not None and not (segment_s >= 0 and math.isfinite(segment_s)):
@@ -380,9 +398,22 @@ class Problem:
         return kalman.discretize(self.linear(effects, params), self.noise(levels), self.fs, self.channels)
 
     def evaluate(self, effects, params, levels, keep=False) -> kalman.LogLik:
-        """The log-likelihood at these values (no scale concentrated)."""
+        """The log-likelihood at these values (no scale concentrated). A point evaluated before is
+        not evaluated again (a fit's start is its score test's centre, its optimum is evaluated
+        again for the scale; the filter is deterministic, so the value is the same to the bit)."""
+        key = None
+        if not keep:
+            key = (tuple(effects), tuple(sorted((params or {}).items())), tuple(sorted(levels.items())))
+            hit = self._memo.get(key)
+            if hit is not None:
+                return hit
         self.evaluations += 1
-        return kalman.loglike(self.y, self.system(effects, params, levels), keep=keep, record_runs=self.runs)
+        r = kalman.loglike(self.y, self.system(effects, params, levels), keep=keep, record_runs=self.runs)
+        if key is not None:
+            if len(self._memo) >= MEMO_SIZE:
+                self._memo.clear()
+            self._memo[key] = r
+        return r
 
     def profile(self, effects, params, levels) -> tuple[float, float]:
         """(log L with the common noise scale at its optimum, that scale c on the variances)."""
@@ -612,8 +643,34 @@ class Problem:
 
     def fit_best(self, effects, names, starts, free_noise=True, maxiter=200) -> ExactFit | None:
         """The best of the fits of ``names`` (:meth:`fit`) from each of ``starts``, (params, levels)
-        pairs, or None where no start gives a valid model; its ``evaluations`` are those of all."""
+        pairs, or None where no start gives a valid model; its ``evaluations`` are those of all on
+        the whole record.
+
+        A fit with the noise held (``free_noise`` False: starts that differ in the physical
+        parameters, a grid of line positions) on a record long enough to have a :attr:`piece` fits
+        each start on the piece first (the basin it leads to), and only the best of those optima
+        (and any other distinct one within :data:`PIECE_MARGIN` of it) again on the whole record,
+        from the piece's optimum: the choice among basins costs a share of the record, the value
+        returned is the whole record's optimum. Starts of the noise are all fitted on the whole
+        record: which of the noise's optima a model lacking a line prefers is a property of the
+        whole record, and a piece can rank them the other way."""
         n0 = self.evaluations
+        starts = list(starts)
+        sub = self.piece if len(starts) > 1 and not free_noise else None
+        if sub is not None:
+            found = []
+            for p, lv in starts:
+                try:
+                    found.append(sub.fit(effects, names, p, lv, free_noise, maxiter))
+                except FitError:
+                    continue
+            found.sort(key=lambda f: -f.loglike)
+            kept = []
+            for f in found:  # (optima within 1 of a better one kept: the same optimum)
+                if f.loglike > found[0].loglike - PIECE_MARGIN and all(f.loglike < g.loglike - 1.0 for g in kept):
+                    kept.append(f)
+            if kept:
+                starts = [(f.parameters, f.levels) for f in kept]
         best = None
         for p, lv in starts:
             try:
@@ -625,6 +682,48 @@ class Problem:
         if best is not None:
             best.evaluations = self.evaluations - n0
         return best
+
+    def fit_everything(self, effects, names, params=None) -> ExactFit | None:
+        """The fit of ``names`` and the noise from every start, the best (None where none gives a
+        valid model): each start of the parameters (:meth:`starts`) with both spectral noise
+        starts, and the route of a diagnosis: the noise of the model at its start values fitted
+        first, then ``names`` from their starts with that noise held, then everything from those
+        levels and from the spectral ones for that model. (From the spectral starts alone the fit
+        can stay in an optimum far below: on a 20 min, 2 Hz record of the hand-written truth with
+        drifts it ended 1.9e4 lower, with the anisotropy's angle on its bound.)"""
+        effects, names = tuple(effects), tuple(names)
+        params = dict(params or {})
+        direct = [(st, lv) for st in self.starts(effects, names, params)
+                  for lv in self.noise_start(effects, {**params, **st}, every=True)]
+        route = []
+        try:
+            null = self.fit(effects, (), params)
+        except FitError:
+            null = None
+        if null is not None:
+            held = self.fit_best(effects, names, [({**null.parameters, **st}, null.levels)
+                                                  for st in self.starts(effects, names, null.parameters)],
+                                 free_noise=False)
+            if held is not None:
+                route = [(held.parameters, lv) for lv in
+                         [held.levels] + self.noise_start(effects, held.parameters, every=True)]
+        return self.fit_best(effects, names, [({**params, **p}, lv) for p, lv in direct] + route)
+
+    @cached_property
+    def piece(self) -> "Problem | None":
+        """The same problem on the record's first max(:data:`PIECE_S`, :data:`PIECE_SHARE` of it)
+        seconds, or None where the record is shorter than three such pieces or the piece lacks a
+        channel."""
+        n = int(round(max(PIECE_S, PIECE_SHARE * self.m.duration) * self.fs))
+        if 3 * n > len(self.y) or not np.all(np.isfinite(self.y[:n]).any(axis=0)):
+            return None
+        m = self.m
+        cut = Measurement(m.path, m.fs, m.t0, {k: v[:n] for k, v in m.channels.items()},
+                          [(a, min(b, n)) for a, b in m.segments if a < n], list(m.notes))
+        sub = Problem(cut, self.model, self.overrides, self.noise_spec, self.threads)
+        sub.piece = None  # (the cached property of the piece itself: no piece of a piece)
+        sub._local = self._local  # (inside :meth:`map`, the piece's fits evaluate serially too)
+        return sub
 
     def _stage(self, effects, names, params, levels, free_levels, maxiter):
         keys = list(names) + list(free_levels)

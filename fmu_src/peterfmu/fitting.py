@@ -82,7 +82,9 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, nois
         workers=None, problem: Problem | None = None) -> FitResult:
     """Fit the effects' parameters (and the re-estimated ``params``) to ``measurement``: from every
     start of the parameters (:meth:`peterfmu.exact.Problem.starts`) with each of the record's two
-    spectral noise starts, the best kept (the noise of a model that lacks a line has several optima).
+    spectral noise starts, and along a diagnosis' route (the noise first, then the parameters with
+    it held, then everything), the best kept (:meth:`peterfmu.exact.Problem.fit_everything`: the
+    noise of a model that lacks a line has several optima).
 
     Parameters
     ----------
@@ -104,8 +106,7 @@ def fit(measurement, effects=(), params=(), model="single", overrides=None, nois
     if not names:
         raise ParameterError("nothing to fit: allowed --effect NAME (an effect with parameters) or --param NAME")
     pb = problem or Problem(measurement, model, overrides, noise, threads=workers)
-    best = pb.fit_best(effects, names, [(st, lv) for st in pb.starts(effects, names)
-                                        for lv in pb.noise_start(effects, st, every=True)])
+    best = pb.fit_everything(effects, names)
     if best is None:
         raise FitError(f"no valid model at any start of the fit of {', '.join(names)}")
     cov = pb.covariance(best)
