@@ -230,6 +230,7 @@ def test_a_campaign_on_records_of_an_independent_truth_model_finds_and_joins_the
         assert r["selected"].split(",")[0] == "swing_anisotropy", r
         assert abs(r["aniso_eps"] - 0.015) < 3 * r["aniso_eps_sigma"], r
     jf = cp.joint_fit(paths, ("aniso_eps", "aniso_alpha"), opts, quiet=True)
+    assert [r["status"] for r in jf.records] == ["ok"] * 3, jf.records
     for n, truth in (("aniso_eps", 0.015), ("aniso_alpha", 0.4)):
         own = np.array([r[f"{n}_sigma"] for r in jf.records])
         assert jf.sigmas[n] == pytest.approx(np.sum(own ** -2.0) ** -0.5, rel=0.10)
