@@ -1,4 +1,4 @@
-"""peterfmu bench (issue #7): it reports ratios to same-run floors; it never fails on timing."""
+"""peterfmu bench: it reports ratios to same-run floors; it never fails on timing."""
 import json
 
 import pytest

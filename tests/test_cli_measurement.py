@@ -1,4 +1,4 @@
-"""The measurement commands from the shell: synth, compare, diagnose, fit (issue #5 items 2, 4, 6, 7)."""
+"""The measurement commands from the shell: synth, compare, diagnose, fit."""
 import json
 import math
 

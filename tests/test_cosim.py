@@ -1,4 +1,4 @@
-"""Closed loop (issue #6): the SSP run by two hosts that share no code, against the loop's theory."""
+"""Closed loop: the SSP run by two hosts that share no code, against the loop's theory."""
 import numpy as np
 import pytest
 from fmpy.validation import validate_fmu

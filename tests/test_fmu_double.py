@@ -32,7 +32,7 @@ def test_fmpy_validate_finds_no_problem(fmu):
 
 
 def test_fmu_rings_at_the_papers_2dof_lines(ringing):
-    """Issue #3: within 3 % of 0.40, 0.58 and 0.61 Hz, within 10 % of 1.4 mHz, two bounces in z;
+    """The seed paper's reported 2-DoF peaks: within 3 % of 0.40, 0.58 and 0.61 Hz, within 10 % of 1.4 mHz, two bounces in z;
     and every line equals the eigenproblem's to 1e-8 (the record is these lines: residual < 1e-9)."""
     fit, expected = ringing
     assert fit.residual_rms / fit.signal_rms < 1e-9

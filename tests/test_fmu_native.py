@@ -1,4 +1,4 @@
-"""Native FMI 2.0 co-simulation FMUs (issue #8, in progress): no Python in the FMU at run time."""
+"""Native FMI 2.0 co-simulation FMUs: no Python in the FMU at run time."""
 import math
 
 import numpy as np
@@ -56,7 +56,7 @@ def test_model_exchange_under_cvode_converges_to_the_exact_stepping(native_dir, 
 
 
 def test_native_single_pendulum_steps_over_a_million_times_a_second_from_c():
-    """Issue #8 goal: >= 1 M steps/s from a C host (fmi2DoStep + fmi2GetReal of six outputs);
+    """The goal: >= 1 M steps/s from a C host (fmi2DoStep + fmi2GetReal of six outputs);
     measured here ~9 M/s (single) and ~3 M/s (double). A loose floor, not a timing test."""
     assert bench_native("single", steps=2_000_000)["steps_per_second"] > 1e6
 

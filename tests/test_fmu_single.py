@@ -66,7 +66,7 @@ def test_simulated_lines_match_the_eigenfrequencies(fmu):
 
 
 def test_with_paper_eq1_the_fmu_swing_splits_by_14p7_mhz(fmu):
-    """Issue #2: eq. (1) at theta0 = 36 mrad, eta0 = -8.4 mrad splits the swing by about 14.7 mHz."""
+    """The seed paper's eq. (1) at theta0 = 36 mrad, eta0 = -8.4 mrad splits the swing by about 14.7 mHz."""
     sv = dict(START, paper_eq1=True, **PAPER_ANGLES)
     t, y = run_fmu(fmu, sv, stop_time=2000.0, step=0.04)
     chk = measure_lines(y, 25.0, expected_lines(dict(PAPER_ANGLES, paper_eq1=True)))
@@ -226,7 +226,7 @@ def test_fmpy_simulate_exits_0_from_folders_of_every_length(fmu, tmp_path):
 
 
 def test_fifty_consecutive_fmpy_simulate_shell_runs_exit_0(fmu, tmp_path):
-    """Issue #2 saw rc 134 ("corrupted double-linked list") at interpreter exit; cause and fix: README."""
+    """An earlier build exited with rc 134 ("corrupted double-linked list") at interpreter exit; cause and fix: README."""
     fmpy_cli = Path(sys.executable).with_name("fmpy")
     cmd = [str(fmpy_cli), "simulate", str(fmu), "--stop-time", "1000", "--output-interval", "0.04",
            "--start-values", "theta_start", "1e-5", "phi_start", "1e-4", "--output-file", str(tmp_path / "o.csv")]

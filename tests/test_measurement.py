@@ -1,4 +1,4 @@
-"""Reading measurements (issue #5, item 1): the file contract, and every kind of bad data refused by
+"""Reading measurements: the file contract, and every kind of bad data refused by
 name or treated explicitly."""
 import numpy as np
 import pytest

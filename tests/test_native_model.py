@@ -1,4 +1,4 @@
-"""Groundwork of the native FMUs (issue #8): the C port of the model assembly and of the exact ZOH
+"""Groundwork of the native FMUs: the C port of the model assembly and of the exact ZOH
 stepping, compiled with gcc here, against the Python model it ports."""
 from pathlib import Path
 

@@ -1,7 +1,7 @@
 """The 1-soft-DoF model: the two conventions, what eq. (1) leaves out, the doublet it predicts.
 
 References: the seed paper (eq. 1 and the footnote values), and our own first-order expansion
-of the consistent linearization quoted in issue #2 (the K couplings below).
+of the consistent linearization (the K couplings below).
 """
 import numpy as np
 import pytest
@@ -64,7 +64,7 @@ def test_consistent_mass_matrix_equals_eq1_to_first_order(angles):
 
 
 def test_consistent_stiffness_has_the_first_order_gravity_couplings_eq1_leaves_out():
-    """Derived in issue #2 (rotation order Rx Ry Rz): K_th,ph = -m g l1 eta0, K_et,ph = m g l1 theta0,
+    """Derived by hand (rotation order Rx Ry Rz): K_th,ph = -m g l1 eta0, K_et,ph = m g l1 theta0,
     K_th,de = -m g l1 theta0 / l_cm, K_et,de = -m g l1 eta0 / l_cm. Checked to 1e-3 at 1 mrad."""
     th0, et0 = 1e-3, -0.7e-3
     K = assemble("single", {"theta0": th0, "eta0": et0}).K
@@ -77,13 +77,13 @@ def test_consistent_stiffness_has_the_first_order_gravity_couplings_eq1_leaves_o
 
 
 def test_eq1_splits_the_swing_by_14p7_mhz_at_the_papers_angles():
-    """Issue #2: eq. (1) with theta0 = 36 mrad, eta0 = -8.4 mrad gives about 14.7 mHz (the paper reads 14 mHz)."""
+    """The seed paper's eq. (1) with theta0 = 36 mrad, eta0 = -8.4 mrad gives about 14.7 mHz (the paper reads 14 mHz)."""
     f = frequencies(paper_eq1=True, **PAPER_ANGLES)
     assert (f[2] - f[1]) * 1e3 == pytest.approx(14.70, abs=0.01)
 
 
 def test_consistent_model_barely_splits_the_swing_at_the_papers_angles():
-    """Issue #2: the consistent linearization gives about 0.008 mHz, 1800 times less than eq. (1)."""
+    """The consistent linearization (the nonlinear rigid-body simulation agrees) gives about 0.008 mHz, 1800 times less than eq. (1)."""
     f = frequencies(**PAPER_ANGLES)
     assert (f[2] - f[1]) * 1e3 == pytest.approx(0.0082, abs=0.0003)
 

@@ -15,7 +15,7 @@ def _system(**overrides):
 
 
 def test_outputs_do_not_depend_on_the_communication_step():
-    """Issue #2: 0.04 s and 1 s steps agree to 1e-9 of each channel's amplitude at common times."""
+    """0.04 s and 1 s steps agree to 1e-9 of each channel's amplitude at common times."""
     A, B, C, x0 = _system(**PAPER_ANGLES)
     u_small = np.tile([1e-9, 0, 0, 0, 0, 2e-12], (25000, 1))      # constant inputs, held over every step
     fine = simulate(A, B, C, x0, u_small, 0.04)[::25]

@@ -1,4 +1,4 @@
-"""The bundled paper-story record (issue #5, item 8): reproducible, and showing what the paper saw."""
+"""The bundled paper-story record: reproducible, and showing what the paper saw."""
 import numpy as np
 
 from peterfmu.measurement import read_measurement

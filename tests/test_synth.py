@@ -1,4 +1,4 @@
-"""Synthetic records (issue #5, item 7): exact noise-driven sampling, reproducible by seed."""
+"""Synthetic records: exact noise-driven sampling, reproducible by seed."""
 import numpy as np
 import pytest
 from scipy.signal import welch

@@ -1,4 +1,4 @@
-"""The validation suite's quick run (issue #4): every case runs through fmpy and passes its tolerance."""
+"""The validation suite's quick run: every case runs through fmpy and passes its tolerance."""
 from peterfmu.validate import run_validation
 
 CASES = ("SinglePendulum ideal", "Paper's bounce slip", "Misalignment sweep, eq. (1)", "Misalignment sweep, consistent",

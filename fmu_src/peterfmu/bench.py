@@ -1,4 +1,4 @@
-"""``peterfmu bench`` (issue #7): how fast the FMUs step, the diagnosis runs and records load,
+"""``peterfmu bench``: how fast the FMUs step, the diagnosis runs and records load,
 each as a ratio to a floor measured in the same process and run (absolute times on a shared
 machine are noise; ratios to a same-run baseline are not).
 

@@ -208,7 +208,7 @@ class PendulumSlave(RejectingSlave):
             self._y = st.y.tolist()
 
     def do_step(self, current_time, step_size):
-        # the good path first and alone: this runs once per communication step (issue #7)
+        # the good path first and alone: this runs once per communication step
         st = self._stepper
         if st is not None and not self._u_bad and 0.0 <= step_size < math.inf:
             if self.peterfmu_error:

@@ -1,4 +1,4 @@
-"""The seed paper's 1-DoF story replayed on bundled synthetic data (issue #5, item 8).
+"""The seed paper's 1-DoF story replayed on bundled synthetic data.
 
 The paper's ideal model could not explain its 1-DoF record: a swing doublet (0.558/0.572 Hz) whose
 Lissajous figure is tilted by about 13 degrees, the torsion channel showing the swing frequencies,

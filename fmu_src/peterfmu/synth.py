@@ -1,5 +1,5 @@
 """Synthetic measurements: the linear model driven by white force/torque noise, seen through white
-sensor noise, sampled exactly (issue #5, item 7: the data its tests and demo replay).
+sensor noise, sampled exactly (the data the tests and the demo replay).
 
 Between samples the excitation is continuous white noise of one-sided level ``force_asd`` [N/sqrt(Hz)
 on each translation, N m/sqrt(Hz) on each rotation of the TM]; its exact discrete-time effect over a
