@@ -292,33 +292,6 @@ def test_a_noise_fit_of_a_model_lacking_the_doublet_keeps_the_better_of_its_star
     assert pb.fit().loglike >= max(alone) - 1e-6
 
 
-def test_a_fit_from_grid_starts_reaches_the_whole_records_best_optimum_through_its_piece():
-    """On a record three pieces long (1.5 h at 4 Hz, the bench's record with a hidden anisotropy),
-    the anisotropy's fit with the noise held, from its three grid starts, chooses its basin on the
-    first half hour and polishes that optimum alone on the whole record: log L at least that of
-    fitting every start on the whole record (less 0.01, the optimizer's tolerance), with at most
-    60 % of those evaluations. The noise's own starts are fitted on the whole record: on this
-    record the piece ranks their optima the other way (by 936; the whole record by 183)."""
-    from peterfmu.bench import _record
-    m = as_measurement(_record(5400.0, 4.0))
-    direct = Problem(m, "single")
-    direct.piece = None
-    pb = Problem(m, "single")
-    assert pb.piece is not None and pb.piece.m.duration == pytest.approx(1800.0)
-    null = direct.fit()
-    names = ("aniso_eps", "aniso_alpha")
-    starts = [({**null.parameters, **st}, null.levels)
-              for st in pb.starts(("swing_anisotropy",), names, null.parameters)]
-    assert len(starts) == 3
-    a = direct.fit_best(("swing_anisotropy",), names, starts, free_noise=False)
-    b = pb.fit_best(("swing_anisotropy",), names, starts, free_noise=False)
-    assert b.loglike >= a.loglike - 0.01
-    assert b.evaluations <= 0.6 * a.evaluations
-    noise = pb.fit()  # (the noise's starts: whole record, so the same as fitting them directly)
-    assert noise.loglike == pytest.approx(null.loglike, abs=1e-9)
-    assert Problem(record(duration=5000.0)).piece is None  # (shorter than three pieces: none)
-
-
 def test_a_joint_fit_after_a_model_that_explains_every_line_needs_no_spectral_starts():
     """Once the anisotropy is in the model (1 h at 4 Hz, the bench's record: no line left
     unexplained), the noise has one optimum near the current levels: the damping candidate's joint

@@ -17,9 +17,7 @@ one sensor level is held as the reference during the search, and the levels are 
 scale applied. The optimizer is L-BFGS-B on parameters measured in units of their own standard
 error (a diagonal curvature probe at the start sets them), with forward-difference gradients
 evaluated in threads (the C loop releases the GIL); a step's candidates are fitted side by side
-instead (:meth:`Problem.map`). A fit of the physical parameters from several starts, the noise
-held, fits each on a piece of a long record first and only the best piece optimum on the whole
-record (:meth:`Problem.fit_best`). A sensor
+instead (:meth:`Problem.map`). A sensor
 level's range starts at :data:`SENSOR_FLOOR`.
 
 Uncertainties: the observed information (central-difference Hessian of log L in all free
@@ -42,7 +40,6 @@ from scipy.optimize import minimize, nnls
 
 from . import kalman
 from .effects import resolve, user_rows
-from .measurement import Measurement
 from .model import INPUTS, OUTPUTS, assemble
 from .parameters import ParameterError, Values
 
@@ -56,15 +53,6 @@ SENSOR_FLOOR = 1e-6
 MEMO_SIZE = 20_000
 """Evaluations of log L a problem remembers (:meth:`Problem.evaluate`), about 2 MB."""
 
-PIECE_S = 1800.0
-"""Shortest piece of a record [s] on which a fit from several starts, the noise held, finds its basin
-(:meth:`Problem.fit_best`); the piece is also at least :data:`PIECE_SHARE` of the record."""
-PIECE_SHARE = 1 / 8
-"""Least share of the record in the piece: its resolution is then that of the record's Welch
-segments (eight per record), which place the starts' lines."""
-PIECE_MARGIN = 10.0
-"""Log-likelihood on the piece within which a second optimum of the starts is polished on the
-whole record too (further below, the whole record ranks them as the piece does)."""
 
 
 INVALID = (ParameterError, np.linalg.LinAlgError, FloatingPointError, ValueError, OverflowError)
@@ -347,7 +335,6 @@ class Problem:
         self._local = threading.local()
         self._memo = {}
         self.evaluations = 0
-        """Evaluations of log L on the whole record (those on :attr:`piece` are its own)."""
         self._spectra = None
         self.segment_s = segment_s
         if segment_s is not None and not (segment_s >= 0 and math.isfinite(segment_s)):
@@ -643,34 +630,8 @@ class Problem:
 
     def fit_best(self, effects, names, starts, free_noise=True, maxiter=200) -> ExactFit | None:
         """The best of the fits of ``names`` (:meth:`fit`) from each of ``starts``, (params, levels)
-        pairs, or None where no start gives a valid model; its ``evaluations`` are those of all on
-        the whole record.
-
-        A fit with the noise held (``free_noise`` False: starts that differ in the physical
-        parameters, a grid of line positions) on a record long enough to have a :attr:`piece` fits
-        each start on the piece first (the basin it leads to), and only the best of those optima
-        (and any other distinct one within :data:`PIECE_MARGIN` of it) again on the whole record,
-        from the piece's optimum: the choice among basins costs a share of the record, the value
-        returned is the whole record's optimum. Starts of the noise are all fitted on the whole
-        record: which of the noise's optima a model lacking a line prefers is a property of the
-        whole record, and a piece can rank them the other way."""
+        pairs, or None where no start gives a valid model; its ``evaluations`` are those of all."""
         n0 = self.evaluations
-        starts = list(starts)
-        sub = self.piece if len(starts) > 1 and not free_noise else None
-        if sub is not None:
-            found = []
-            for p, lv in starts:
-                try:
-                    found.append(sub.fit(effects, names, p, lv, free_noise, maxiter))
-                except FitError:
-                    continue
-            found.sort(key=lambda f: -f.loglike)
-            kept = []
-            for f in found:  # (optima within 1 of a better one kept: the same optimum)
-                if f.loglike > found[0].loglike - PIECE_MARGIN and all(f.loglike < g.loglike - 1.0 for g in kept):
-                    kept.append(f)
-            if kept:
-                starts = [(f.parameters, f.levels) for f in kept]
         best = None
         for p, lv in starts:
             try:
@@ -708,22 +669,6 @@ class Problem:
                 route = [(held.parameters, lv) for lv in
                          [held.levels] + self.noise_start(effects, held.parameters, every=True)]
         return self.fit_best(effects, names, [({**params, **p}, lv) for p, lv in direct] + route)
-
-    @cached_property
-    def piece(self) -> "Problem | None":
-        """The same problem on the record's first max(:data:`PIECE_S`, :data:`PIECE_SHARE` of it)
-        seconds, or None where the record is shorter than three such pieces or the piece lacks a
-        channel."""
-        n = int(round(max(PIECE_S, PIECE_SHARE * self.m.duration) * self.fs))
-        if 3 * n > len(self.y) or not np.all(np.isfinite(self.y[:n]).any(axis=0)):
-            return None
-        m = self.m
-        cut = Measurement(m.path, m.fs, m.t0, {k: v[:n] for k, v in m.channels.items()},
-                          [(a, min(b, n)) for a, b in m.segments if a < n], list(m.notes))
-        sub = Problem(cut, self.model, self.overrides, self.noise_spec, self.threads)
-        sub.piece = None  # (the cached property of the piece itself: no piece of a piece)
-        sub._local = self._local  # (inside :meth:`map`, the piece's fits evaluate serially too)
-        return sub
 
     def _stage(self, effects, names, params, levels, free_levels, maxiter):
         keys = list(names) + list(free_levels)
