@@ -278,9 +278,7 @@ def _full_fit(pb, f, lacking: bool = True):
     levels, which ``f`` holds (on the bench's 2 h, 25 Hz record all three starts of the second
     step's candidates end within 0.01 of each other, the spectral ones after 10 to 60 iterations
     instead of 2)."""
-    starts = [f.levels] + (pb.noise_start(f.effects, f.parameters, every=True) if lacking else [])
-    g = pb.fit_best(f.effects, f.names, [(f.parameters, lv) for lv in starts])
-    return g if g is not None and g.loglike > f.loglike else f
+    return pb.free_noise(f, spectral=lacking)
 
 
 def _sigmas(pb, fit):

@@ -17,8 +17,8 @@ one sensor level is held as the reference during the search, and the levels are 
 scale applied. The optimizer is L-BFGS-B on parameters measured in units of their own standard
 error (a diagonal curvature probe at the start sets them), with forward-difference gradients
 evaluated in threads (the C loop releases the GIL); a step's candidates are fitted side by side
-instead (:meth:`Problem.map`). A sensor
-level's range starts at :data:`SENSOR_FLOOR`.
+instead (:meth:`Problem.map`). A sensor level's range starts at
+:data:`SENSOR_FLOOR`.
 
 Uncertainties: the observed information (central-difference Hessian of log L in all free
 parameters, every noise level included, at the optimum) and the sandwich covariance
@@ -52,7 +52,6 @@ SENSOR_FLOOR = 1e-6
 
 MEMO_SIZE = 20_000
 """Evaluations of log L a problem remembers (:meth:`Problem.evaluate`), about 2 MB."""
-
 
 
 INVALID = (ParameterError, np.linalg.LinAlgError, FloatingPointError, ValueError, OverflowError)
@@ -649,26 +648,34 @@ class Problem:
         valid model): each start of the parameters (:meth:`starts`) with both spectral noise
         starts, and the route of a diagnosis: the noise of the model at its start values fitted
         first, then ``names`` from their starts with that noise held, then everything from those
-        levels and from the spectral ones for that model. (From the spectral starts alone the fit
-        can stay in an optimum far below: on a 20 min, 2 Hz record of the hand-written truth with
-        drifts it ended 1.9e4 lower, with the anisotropy's angle on its bound.)"""
+        levels and from the spectral ones for that model (:meth:`free_noise`). (From the spectral
+        starts alone the fit can stay in an optimum far below: on a 20 min, 2 Hz record of the
+        hand-written truth with drifts it ended 1.9e4 lower, with the anisotropy's angle on its
+        bound.)"""
         effects, names = tuple(effects), tuple(names)
         params = dict(params or {})
-        direct = [(st, lv) for st in self.starts(effects, names, params)
+        starts = self.starts(effects, names, params)
+        direct = [({**params, **st}, lv) for st in starts
                   for lv in self.noise_start(effects, {**params, **st}, every=True)]
-        route = []
+        best = self.fit_best(effects, names, direct)
         try:
-            null = self.fit(effects, (), params)
+            null = self.fit(effects, (), params)  # (its parameters are ``params``: it fits none)
         except FitError:
-            null = None
-        if null is not None:
-            held = self.fit_best(effects, names, [({**null.parameters, **st}, null.levels)
-                                                  for st in self.starts(effects, names, null.parameters)],
-                                 free_noise=False)
-            if held is not None:
-                route = [(held.parameters, lv) for lv in
-                         [held.levels] + self.noise_start(effects, held.parameters, every=True)]
-        return self.fit_best(effects, names, [({**params, **p}, lv) for p, lv in direct] + route)
+            return best
+        held = self.fit_best(effects, names, [({**params, **st}, null.levels) for st in starts], free_noise=False)
+        if held is not None:
+            routed = self.free_noise(held)
+            if best is None or routed.loglike > best.loglike:
+                best = routed
+        return best
+
+    def free_noise(self, f: ExactFit, spectral: bool = True) -> ExactFit:
+        """``f`` fitted again with every noise level free, from its own levels and, with
+        ``spectral``, from both of the record's spectral starts for its model
+        (:meth:`noise_start`): the best, never below ``f``."""
+        starts = [f.levels] + (self.noise_start(f.effects, f.parameters, every=True) if spectral else [])
+        g = self.fit_best(f.effects, f.names, [(f.parameters, lv) for lv in starts])
+        return g if g is not None and g.loglike > f.loglike else f
 
     def _stage(self, effects, names, params, levels, free_levels, maxiter):
         keys = list(names) + list(free_levels)
