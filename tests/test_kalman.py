@@ -122,6 +122,26 @@ def test_steady_gain_and_fold_leave_the_likelihood_of_a_long_record_unchanged(mo
     assert fast.n_obs == ref.n_obs == 6000 * 6 - 30 * 6 - 1
 
 
+@pytest.mark.parametrize("model, noise", [("single", kalman.Noise()), ("double", kalman.Noise()),
+                                          ("double", DRIFT)])
+def test_a_records_means_summed_once_give_the_loops_own_likelihood_to_the_bit(model, noise):
+    """A fit passes the record's channel means, summed once (``runs(y).means``), where the loop
+    would sum them on every evaluation: log L, its parts and the offsets are the same to the bit
+    (the same sums in the same order), with a gap and a missing channel. (The double pendulum with
+    drift states has 22 states, past the vectorised products: the loop's plain ones.)"""
+    sys = kalman.discretize(assemble(model, {}), noise, 10.0)
+    y = simulate(sys, 4000, np.random.default_rng(4))
+    y[1000:1030] = np.nan
+    y[2000, 3] = np.nan
+    rr = kalman.runs(y)
+    assert rr.means is not None and np.isfinite(rr.means).all()
+    once, each = kalman.loglike(y, sys, record_runs=rr), kalman.loglike(y, sys)
+    assert (once.value, once.quadratic, once.logdet) == (each.value, each.quadratic, each.logdet)
+    assert np.array_equal(once.offsets, each.offsets)
+    kept = kalman.loglike(y, sys, keep=True, record_runs=rr)
+    assert np.array_equal(kept.terms, kalman.loglike(y, sys, keep=True).terms, equal_nan=True)
+
+
 @pytest.mark.parametrize("model", ["single", "double"])
 def test_a_barely_driven_mode_takes_the_steady_gain_at_once_and_stays_exact(model):
     """Forces of 1e-19 on F_z and tau_z: the bounce and torsion barely driven, their covariance

@@ -198,11 +198,12 @@ def likelihood(quick: bool, workdir: Path, progress=print) -> dict:
         weak = kalman.discretize(assemble(model), kalman.Noise(force_asd=(3e-10, 3e-10, 1e-19, 1e-13, 1e-13, 1e-19)),
                                  25.0)  # bounce and torsion barely driven: their covariance decays as 1/k
         row = {}
+        record_runs = kalman.runs(syn.outputs)  # (once per record, as a fit has it)
         for label, s in (("offsets", sysd), ("no offsets", kalman.without_offsets(sysd)), ("barely driven", weak)):
             best = np.inf
             for _ in range(3):
                 t0 = time.perf_counter()
-                r = kalman.loglike(syn.outputs, s)
+                r = kalman.loglike(syn.outputs, s, record_runs=record_runs)
                 best = min(best, time.perf_counter() - t0)
             row[label] = {"seconds": best, "fold_at": r.fold_at, "steady_at": r.steady_at}
         # the adjoint gradient by every noise level (log ASDs of the driven inputs and the sensors)

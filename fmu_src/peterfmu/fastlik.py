@@ -19,7 +19,7 @@ SOURCES = (Path(__file__).resolve().parent / "native" / "kalman.c",)
 HEADERS = (Path(__file__).resolve().parent / "native" / "pf_jacobi.h",)
 """Headers the sources include (in the cache key, not compiled; shared with the native FMUs)."""
 _LIB = {}
-FLAGS = ("-shared", "-fPIC", "-O3", "-std=c99", "-fno-math-errno")
+FLAGS = ("-shared", "-fPIC", "-O3", "-std=c99", "-fno-math-errno", "-fno-tree-loop-distribute-patterns")
 """gcc's flags (no ``-march=native`` or fast-math: a shared cache must run anywhere, with the same
 round-off on every machine)."""
 
@@ -69,7 +69,9 @@ def _library():
 
 _INT, _PTR, _DOUBLE = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
 _SIGNATURES = {  # the C functions' result and argument types
-    "pf_kalman": (_INT, [_INT] * 5 + [_PTR] * 9 + [_DOUBLE] * 2 + [_PTR] * 7 + [_INT, _PTR, ctypes.c_long, _PTR, _PTR]),
+    "pf_kalman": (_INT, [_INT] * 5 + [_PTR] * 9 + [_DOUBLE] * 2 + [_PTR] * 7
+                  + [_INT, _PTR, ctypes.c_long, _PTR, _PTR, _INT]),
+    "pf_means": (_INT, [_INT] * 2 + [_PTR] * 2),
     "pf_adjoint": (_INT, [_INT] * 3 + [ctypes.c_long, _PTR, ctypes.c_long] + [_PTR] * 9),
     "pf_known_logdet": (_INT, [_INT] * 2 + [_PTR] * 5 + [_INT, _PTR, ctypes.c_long] + [_PTR] * 3),
 }
@@ -96,6 +98,12 @@ def adjoint():
 def known_logdet():
     """The C function ``pf_known_logdet`` (:func:`peterfmu.kalman.known_start_logdet`), or None."""
     return _bind("pf_known_logdet")
+
+
+def means():
+    """The C function ``pf_means`` (each channel's mean over its finite samples, the C loop's
+    centre), or None."""
+    return _bind("pf_means")
 
 
 def kalman():

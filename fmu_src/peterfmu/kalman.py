@@ -42,6 +42,7 @@ solution of the Riccati equation (found by doubling, :func:`riccati`).
 from __future__ import annotations
 
 import math
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -342,18 +343,26 @@ class Runs:
     masks: np.ndarray
     which: np.ndarray
     length: np.ndarray
+    means: np.ndarray | None = None
+    """Each channel's mean over its finite samples, as the C loop sums it (None without the loop)."""
 
 
 def runs(y) -> Runs:
     """The :class:`Runs` of ``y`` (N, p; NaN: missing)."""
-    obs = np.isfinite(np.asarray(y, float))
+    from . import fastlik
+    y = np.ascontiguousarray(y, float)
+    obs = np.isfinite(y)
     N = len(obs)
     if N == 0:
         return Runs(np.zeros((0, obs.shape[1]), bool), np.zeros(0, int), np.zeros(0, int))
     first = np.concatenate([[0], np.flatnonzero(np.any(obs[1:] != obs[:-1], axis=1)) + 1])
     length = np.diff(np.concatenate([first, [N]]))
     masks, which = np.unique(obs[first], axis=0, return_inverse=True)
-    return Runs(masks, np.asarray(which).reshape(-1), length)
+    means, f = None, fastlik.means()
+    if f is not None:
+        means = np.zeros(y.shape[1])
+        f(N, y.shape[1], y.ctypes.data, means.ctypes.data)
+    return Runs(masks, np.asarray(which).reshape(-1), length, means)
 
 
 def _root(G):
@@ -615,12 +624,27 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True, record_ru
     pinf = np.ascontiguousarray(riccati(sys.A, sys.Q, sys.C, sys.R), float) if steady else None
     innov = np.empty((N, p)) if keep else None
     terms = np.empty(N) if keep else None
-    lvbuf = np.empty((N, p)) if steady else None  # the steady stretches' innovations (the augmented columns' sums)
-    status, out, beta, centre = _call(f, y, sys, pinf, lvbuf, constant_channels(sys).astype(np.intc),
-                                      innov=innov, terms=terms)
+    lvbuf = _scratch(N, p) if steady else None  # the steady stretches' innovations (the augmented columns' sums)
+    centred = constant_channels(sys).astype(np.intc)
+    given = None  # (the record's channel means, summed once, where the caller has its runs)
+    if record_runs is not None and record_runs.means is not None:
+        given = np.where(centred != 0, record_runs.means, 0.0)
+    status, out, beta, centre = _call(f, y, sys, pinf, lvbuf, centred, innov=innov, terms=terms, centre=given)
     _raise_status(status, N, p, d)
     ell = known_start_logdet(sys, record_runs if record_runs is not None else runs(y))
     return _loglik(out, sys, beta, centre, ell, innov, terms)
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch(N: int, p: int) -> np.ndarray:
+    """An (N, p) work array for the C loop, kept per thread: a fresh one of a long record costs its
+    pages' first touch (a 2 h record at 25 Hz: 8.6 MB, a fifth of the loop's time)."""
+    buf = getattr(_SCRATCH, "lvbuf", None)
+    if buf is None or buf.shape != (N, p):
+        buf = _SCRATCH.lvbuf = np.empty((N, p))
+    return buf
 
 
 def _call(f, y, sys: Discrete, pinf, lvbuf, centred, innov=None, terms=None, mode=0, sched=None, stats=None,
@@ -632,6 +656,7 @@ def _call(f, y, sys: Discrete, pinf, lvbuf, centred, innov=None, terms=None, mod
     arrs = [np.ascontiguousarray(a, float) for a in (sys.A, sys.Q, sys.C, sys.R, sys.X0, sys.D, sys.P0)]
     out = np.zeros(8)
     beta = np.zeros(max(d - sys.d1, 1))
+    given = centre is not None
     centre = np.zeros(p) if centre is None else centre.copy()
 
     def ptr(a):
@@ -639,7 +664,8 @@ def _call(f, y, sys: Discrete, pinf, lvbuf, centred, innov=None, terms=None, mod
 
     status = f(N, p, n, d, sys.d1, y.ctypes.data, *(a.ctypes.data for a in arrs), ptr(pinf), STEADY_TOL, FOLD_PIVOT,
                out.ctypes.data, beta.ctypes.data, ptr(innov), ptr(terms), ptr(lvbuf), centred.ctypes.data,
-               centre.ctypes.data, mode, ptr(sched), 0 if stats is None else len(stats), ptr(stats), ptr(astore))
+               centre.ctypes.data, mode, ptr(sched), 0 if stats is None else len(stats), ptr(stats), ptr(astore),
+               int(given))
     return status, out, beta, centre
 
 

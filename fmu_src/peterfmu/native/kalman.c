@@ -26,7 +26,8 @@
  * At the end the offsets are folded in the same way. All matrices row-major. A NaN in y is a
  * missing sample of that channel: no update from it.
  *
- * centred (p, may be NULL): channels taken about their mean, returned in centre (p; 0 elsewhere).
+ * centred (p, may be NULL): channels taken about their mean, returned in centre (p; 0 elsewhere);
+ * with centre_given, about centre as given (a record's pf_means where centred, computed once).
  * Returns 0, or k + 1 when the innovation covariance of sample k is not positive definite, or
  * N + 1 when the record does not determine beta, or -1 on bad sizes or no memory, or -2 when the
  * steady closed loop has a unit pole (I - Phi singular) or lvbuf is missing, or -3 when the excess
@@ -264,6 +265,142 @@ static inline void rowdots(int rows, const double *M1, int n1, const double *x1,
     }
 }
 
+/* The steady recursion's products in vectors of four rows (GCC's vector extension: AVX2 where the
+ * CPU has it, two SSE2 halves or plain scalars elsewhere). Each row's sum runs over j in the same
+ * order as rowdots' and each lane does one multiply and one add (no fused multiply-add: -std=c99
+ * contracts nothing), so the sums are rowdots' to the bit; only wider. The matrices are kept by
+ * columns, each column padded to NV vectors of four (rows beyond the matrix zero). Used where
+ * n <= 4 VMAX and p <= 8. */
+typedef double v4d __attribute__((vector_size(32)));
+#define VMAX 4
+#if defined(__x86_64__) && defined(__linux__) && defined(__GNUC__) && !defined(__clang__)
+#define WIDE __attribute__((target_clones("avx2", "default")))  /* (AVX2 only: no FMA, the same bits) */
+#else
+#define WIDE
+#endif
+
+/* acc[0..NV) (+ or - with s) = sum_j M[:, j] x_j, M by columns (ncol of them, NV vectors each) */
+static inline void vdots(const int NV, int ncol, const v4d *M, const double *x, int s, v4d *acc)
+{
+    if (s > 0)
+        for (int j = 0; j < ncol; j++) {
+            const double xj = x[j];
+            for (int v = 0; v < NV; v++) acc[v] += M[j * NV + v] * xj;
+        }
+    else
+        for (int j = 0; j < ncol; j++) {
+            const double xj = x[j];
+            for (int v = 0; v < NV; v++) acc[v] -= M[j * NV + v] * xj;
+        }
+}
+
+/* the rows x ncol row-major M into Mc by columns, NV vectors each (rows <= 4 NV) */
+static void by_columns(int rows, int ncol, const double *M, int NV, v4d *Mc)
+{
+    memset(Mc, 0, sizeof(v4d) * (size_t)ncol * NV);
+    for (int j = 0; j < ncol; j++)
+        for (int i = 0; i < rows; i++) Mc[(size_t)j * NV + i / 4][i % 4] = M[(size_t)i * ncol + j];
+}
+
+/* The steady matrices by columns: C (p x n), Lis (p x p, lower: its zeros above the diagonal add
+ * +-0 to a row's sum, which leaves it as it is), A (n x n), AG (n x p) */
+typedef struct {
+    int on, NVn, NVp;
+    v4d C[4 * VMAX * 2], L[8 * 2], A[4 * VMAX * VMAX], G[8 * VMAX];
+} steady_cols;
+
+static void steady_columns(int n, int p, const double *C, const double *Lis, const double *A, const double *AG,
+                           steady_cols *sc)
+{
+    sc->on = n <= 4 * VMAX && p <= 8;
+    if (!sc->on) return;
+    sc->NVn = (n + 3) / 4;
+    sc->NVp = (p + 3) / 4;
+    by_columns(p, n, C, sc->NVp, sc->C);
+    by_columns(p, p, Lis, sc->NVp, sc->L);
+    by_columns(n, n, A, sc->NVn, sc->A);
+    by_columns(n, p, AG, sc->NVn, sc->G);
+}
+
+/* one steady sample's innovation v = w - C a, w = y - centre, and its whitening lv = Lis v (as
+ * rowdots and the loop over Lis' rows), for a constant NVp (inlined per case: the accumulators
+ * stay in registers; w is built in them, since a vector loaded from scalars just stored waits) */
+static inline void vinnov(const int NVp, int n, int p, const steady_cols *sc, const double *yk, const double *centre,
+                          const double *a, double *v, double *lv)
+{
+    v4d acc[2], buf[2];
+    const double *b = (const double *)buf;
+    for (int u = 0; u < NVp; u++) {
+        double e[4];
+        for (int l = 0; l < 4; l++) e[l] = 4 * u + l < p ? yk[4 * u + l] - centre[4 * u + l] : 0.0;
+        acc[u] = (v4d){e[0], e[1], e[2], e[3]};
+    }
+    vdots(NVp, n, sc->C, a, -1, acc);
+    for (int u = 0; u < NVp; u++) buf[u] = acc[u];
+    for (int j = 0; j < p; j++) v[j] = b[j];
+    for (int u = 0; u < NVp; u++) acc[u] = (v4d){0.0, 0.0, 0.0, 0.0};
+    vdots(NVp, p, sc->L, b, 1, acc);
+    for (int u = 0; u < NVp; u++) buf[u] = acc[u];
+    for (int j = 0; j < p; j++) lv[j] = b[j];
+}
+
+/* the state's step a = A a + AG lv (as rowdots), for a constant NVn */
+static inline void vadvance(const int NVn, int n, int p, const steady_cols *sc, const double *lv, double *a)
+{
+    v4d t[VMAX];
+    for (int u = 0; u < NVn; u++) t[u] = (v4d){0.0, 0.0, 0.0, 0.0};
+    vdots(NVn, n, sc->A, a, 1, t);
+    vdots(NVn, p, sc->G, lv, 1, t);
+    const double *tt = (const double *)t;
+    for (int i = 0; i < n; i++) a[i] = tt[i];
+}
+
+static inline void steady_innov(int n, int p, const steady_cols *sc, const double *yk, const double *centre,
+                                const double *a, double *v, double *lv)
+{
+    if (sc->NVp == 1) vinnov(1, n, p, sc, yk, centre, a, v, lv);
+    else vinnov(2, n, p, sc, yk, centre, a, v, lv);
+}
+
+static inline void steady_advance(int n, int p, const steady_cols *sc, const double *lv, double *a)
+{
+    switch (sc->NVn) {
+    case 1: vadvance(1, n, p, sc, lv, a); break;
+    case 2: vadvance(2, n, p, sc, lv, a); break;
+    case 3: vadvance(3, n, p, sc, lv, a); break;
+    default: vadvance(4, n, p, sc, lv, a); break;
+    }
+}
+
+/* r = H' lv_j + Phi' r from the sample m - 1 back to 0 (lv: m x p), as rowdots, for a constant NVn */
+static inline void vback(const int NVn, int n, int p, const v4d *HTc, const v4d *PTc, const double *lvb, long m,
+                         double *r)
+{
+    for (long j = m - 1; j >= 0; j--) {
+        v4d t[VMAX];
+        for (int u = 0; u < NVn; u++) t[u] = (v4d){0.0, 0.0, 0.0, 0.0};
+        vdots(NVn, p, HTc, lvb + (size_t)j * p, 1, t);
+        vdots(NVn, n, PTc, r, 1, t);
+        const double *tt = (const double *)t;
+        for (int i = 0; i < n; i++) r[i] = tt[i];
+    }
+}
+
+/* the offsets' backward pass (flush_offsets) in vectors: HT = H' (n x p), PhiT = Phi' (n x n) */
+WIDE static void back_sum(int n, int p, const double *HT, const double *PhiT, const double *lvb, long m, double *r)
+{
+    v4d HTc[8 * VMAX], PTc[4 * VMAX * VMAX];
+    int NVn = (n + 3) / 4;
+    by_columns(n, p, HT, NVn, HTc);
+    by_columns(n, n, PhiT, NVn, PTc);
+    switch (NVn) {
+    case 1: vback(1, n, p, HTc, PTc, lvb, m, r); break;
+    case 2: vback(2, n, p, HTc, PTc, lvb, m, r); break;
+    case 3: vback(3, n, p, HTc, PTc, lvb, m, r); break;
+    default: vback(4, n, p, HTc, PTc, lvb, m, r); break;
+    }
+}
+
 /* Lis = Linf^-1 (lower triangular), the steady loop's whitening without divisions */
 static void lower_inverse(int p, const double *Linf, double *Lis)
 {
@@ -349,6 +486,8 @@ static void flush_offsets(int n, int p, int d, int base, int lo, long k0, long n
      * samples |Phi^j| < 1e-20 (decay_length), so only the first J are stored and summed */
     memset(r, 0, sizeof(double) * n);
     if (zin) memcpy(r, zin, sizeof(double) * n);   /* (the frozen runs of the gradient: z given) */
+    else if (n <= 4 * VMAX && p <= 8)
+        back_sum(n, p, HT, PhiT, lvbuf + (size_t)k0 * p, ns < J ? ns : J, r);
     else for (long j = (ns < J ? ns : J) - 1; j >= 0; j--) {
         const double *lv = lvbuf + (size_t)(k0 + j) * p;
         rowdots(n, HT, p, lv, PhiT, n, r, NULL, 1, r2);  /* (HT: H', PhiT: Phi', rows contiguous) */
@@ -555,11 +694,26 @@ static int end_stretch(int mode, int p, int n, long k, long *ist, long maxst, lo
     return 0;
 }
 
-int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double *A, const double *Q,
+/* each channel's mean over its finite samples (0 where it has none): the centre pf_kalman takes
+ * a centred channel about, by the same sum, once per record (centre_given) */
+int pf_means(int N, int p, const double *y, double *mean)
+{
+    double t[64];
+    long cnt[64];
+    if (p > 64) return -1;
+    for (int j = 0; j < p; j++) { t[j] = 0.0; cnt[j] = 0; }
+    for (long k = 0; k < N; k++)  /* (sample by sample: each channel's sum in the same order as pf_kalman's) */
+        for (int j = 0; j < p; j++)
+            if (isfinite(y[(size_t)k * p + j])) { t[j] += y[(size_t)k * p + j]; cnt[j]++; }
+    for (int j = 0; j < p; j++) mean[j] = cnt[j] ? t[j] / (double)cnt[j] : 0.0;
+    return 0;
+}
+
+WIDE int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double *A, const double *Q,
               const double *C, const double *R, const double *X0, const double *D, const double *P0,
               const double *Pinf, double tol, double minpiv, double *out, double *beta_out, double *innov,
               double *terms, double *lvbuf, const int *centred, double *centre, int mode, long *sched,
-              long maxst, double *stats, double *astore)
+              long maxst, double *stats, double *astore, int centre_given)
 {
     if (p > 64 || d + n > 256 || d1 > d || n <= 0) return -1;
     if (mode && (!sched || !stats || !lvbuf || !Pinf || innov || terms || (mode == 1 && !astore))) return -1;
@@ -587,6 +741,8 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
     double *sdx = ew + n;
     double *Lis = sdx + n;  /* Linf^-1: no division in the steady recursion's path */
     int obs[64];
+    steady_cols sc;
+    sc.on = 0;
 
     for (int i = 0; i < n; i++)
         for (int j = 0; j < d; j++) X0i[(size_t)i * dd + (j < d1 ? j : j + n)] = X0[(size_t)i * d + j];
@@ -598,7 +754,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
      * their mean: log L is unchanged (it is invariant to y + X b), and the innovations with beta at
      * zero stay near the noise instead of carrying the offset, whose regression would cancel digits
      * of their sum (an offset of 100 noise sigmas: 1e-5 of log L lost) */
-    for (int j = 0; j < p && mode != 2; j++) {  /* (a frozen run: the recorded run's centre, given) */
+    for (int j = 0; j < p && mode != 2 && !centre_given; j++) {  /* (a frozen run: the recorded run's centre, given) */
         double t = 0.0;
         long cnt = 0;
         if (centred && centred[j])
@@ -647,18 +803,23 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
         if (steady && m == p) {
             /* phase 3: v = y - C a, lv = Linf^-1 v, a = A a + AG lv */
             double v[64], w[64];
-            for (int j = 0; j < p; j++) w[j] = yk[j] - centre[j];
-            rowdots(p, C, n, a, NULL, 0, NULL, w, -1, v);
+            double q = 0.0;
+            if (sc.on) {
+                steady_innov(n, p, &sc, yk, centre, a, v, lv);
+                for (int j = 0; j < p; j++) q += lv[j] * lv[j];
+            } else {
+                for (int j = 0; j < p; j++) w[j] = yk[j] - centre[j];
+                rowdots(p, C, n, a, NULL, 0, NULL, w, -1, v);
+                for (int j = 0; j < p; j++) {
+                    double t = 0.0;
+                    const double *lj = Lis + (size_t)j * p;
+                    for (int i = 0; i <= j; i++) t += lj[i] * v[i];
+                    lv[j] = t;
+                    q += t * t;
+                }
+            }
             if (innov)
                 for (int j = 0; j < p; j++) innov[(size_t)k * p + j] = v[j] / sdinf[j];
-            double q = 0.0;
-            for (int j = 0; j < p; j++) {
-                double t = 0.0;
-                const double *lj = Lis + (size_t)j * p;
-                for (int i = 0; i <= j; i++) t += lj[i] * v[i];
-                lv[j] = t;
-                q += t * t;
-            }
             kadd(&quad, &cquad, q);
             if (mode == 1) {
                 kadd(&qs, &cqs, q);
@@ -677,8 +838,12 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                 }
                 nseg++;
             }
-            rowdots(n, A, n, a, AG, p, lv, NULL, 1, a2);
-            for (int i = 0; i < n; i++) a[i] = a2[i];  /* (a loop: memcpy of n doubles is a call) */
+            if (sc.on) {
+                steady_advance(n, p, &sc, lv, a);
+            } else {
+                rowdots(n, A, n, a, AG, p, lv, NULL, 1, a2);
+                for (int i = 0; i < n; i++) a[i] = a2[i];  /* (a loop: memcpy of n doubles is a call) */
+            }
             continue;
         }
         if (steady) {  /* a missing channel: the stretch's sums, the excess folded in, the covariance recursion */
@@ -876,6 +1041,7 @@ int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const double 
                 if (!have_inf) {
                     if (!steady_gain(n, p, A, C, R, Pinf, G, Linf, AG, &ldinf, sdinf)) { status = k + 1; break; }
                     lower_inverse(p, Linf, Lis);
+                    steady_columns(n, p, C, Lis, A, AG, &sc);
                     have_inf = 1;
                 }
                 if (dd - lo > 0 && !have_off) {
