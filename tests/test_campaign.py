@@ -141,6 +141,28 @@ def test_calibrate_a_null_record_measures_the_rules_false_positive_rate(records)
     assert all(len(v["lrs"]) == 4 for v in cal.null.values())
 
 
+def test_calibrate_with_drifts_bootstraps_records_that_drift_as_the_fitted_model(tmp_path, monkeypatch):
+    """A record with drifts (10 min at 2 Hz, random-walk rates of 1e-10 m/s/sqrt(Hz) and 1e-9
+    rad/s/sqrt(Hz), as peterfmu.kalman's drift states define them), calibrated with ``--noise
+    drift``: each step's model carries its fitted drift levels (every channel's positive), the
+    bootstrap records are synthesized with them and diagnosed with the same noise model, and none
+    fails."""
+    path = tmp_path / "drift.h5"
+    synthesize("single", {}, duration=600.0, fs=2.0, seed=5,
+               drift_asd=(1e-10,) * 3 + (1e-9,) * 3).to_hdf5(path)
+    opts = cp.Options(noise="drift", max_steps=1)
+    start = cp.calibrate_start(str(path), opts)
+    assert "failed" not in start
+    assert all(v > 0 for v in start["models"][0]["drift_asd"]) and start["models"][0]["red_hz"] == []
+    import peterfmu.synth as synth
+    made, real = [], synth.synthesize
+    monkeypatch.setattr(synth, "synthesize", lambda *a, **kw: made.append(kw) or real(*a, **kw))
+    cal = cp.calibrate(str(path), n=2, opts=opts, quiet=True)  # (serial: in this process)
+    assert not cal.failed
+    assert all(len(v["lrs"]) == 2 for v in cal.null.values())
+    assert len(made) == 2 and all(kw["drift_asd"] == start["models"][0]["drift_asd"] for kw in made)
+
+
 def test_detectability_of_the_anisotropy_rises_with_its_size(tmp_path):
     """Two seeds, 10 min at 2 Hz: eps = 1e-3 is found every time, with a sigma far below it; 1e-8
     never (its fit ends at the bound eps = 0 or near it)."""

@@ -5,6 +5,7 @@ from scipy.signal import welch
 
 from peterfmu.measurement import read_measurement
 from peterfmu.model import OUTPUTS, assemble
+from peterfmu.parameters import ParameterError
 from peterfmu.synth import DEFAULT_FORCE_ASD, DEFAULT_SENSOR_ASD, synthesize
 
 
@@ -69,3 +70,37 @@ def test_a_force_set_to_zero_is_simulated_not_refused():
     z = rec.outputs[:, OUTPUTS.index("z")]
     assert np.all(np.isfinite(rec.outputs))
     assert np.std(z) == pytest.approx(DEFAULT_SENSOR_ASD[2] * np.sqrt(2.0 / 2.0), rel=0.05)
+
+
+def test_readout_drift_and_red_noise_have_the_variances_the_likelihoods_model_states():
+    """Drifts and Ornstein-Uhlenbeck readout noise as the exact likelihood's model has them
+    (peterfmu.kalman.discretize): a random walk whose increments have variance a^2 T / 2 (a the
+    one-sided ASD of its rate), and an OU process of PSD a^2 / (1 + (f / f_c)^2), i.e. stationary
+    variance a^2 w_c / 4 and lag-one correlation exp(-w_c T) (Uhlenbeck-Ornstein 1930). 14 h at
+    4 Hz without forces (200 000 samples): the increments' variance within 2 %, the OU variance
+    within 8 % and its correlation within 0.005 (several standard errors of each)."""
+    fs, drift, red, fc = 4.0, 3e-9, 2e-7, 0.05
+    kw = dict(duration=50_000.0, fs=fs, seed=3, force_asd=(0.0,) * 6, sensor_asd=(1e-13,) * 6)
+    syn = synthesize("single", {}, **kw, drift_asd=(drift, 0, 0, 0, 0, 0), red_hz=(fc,),
+                     red_asd=((0, 0, 0, red, 0, 0),))
+    T, wc = 1.0 / fs, 2 * np.pi * fc
+    assert np.var(np.diff(syn.outputs[:, 0])) == pytest.approx(drift ** 2 * T / 2, rel=0.02)
+    ou = syn.outputs[:, 3]
+    assert np.var(ou) == pytest.approx(red ** 2 * wc / 4, rel=0.08)
+    assert np.corrcoef(ou[1:], ou[:-1])[0, 1] == pytest.approx(np.exp(-wc * T), abs=0.005)
+    assert np.max(np.abs(syn.outputs[:, [1, 2, 4, 5]])) < 1e-11  # the other channels: white only
+    plain = synthesize("single", {}, **kw)
+    assert np.array_equal(plain.outputs[:, 1], syn.outputs[:, 1])  # the white noise is the same draw
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"drift_asd": (1e-9,) * 5}, "drift_asd .*: allowed 6 finite ASDs >= 0"),
+    ({"drift_asd": (-1e-9,) + (0,) * 5}, "drift_asd .*: allowed 6 finite ASDs >= 0"),
+    ({"red_hz": (0.0,), "red_asd": ((1e-9,) * 6,)}, r"red_hz \(0.0,\): allowed corner frequencies > 0 Hz"),
+    ({"red_hz": (0.1,), "red_asd": ((1e-9,) * 5,)}, "red_asd .*: allowed, per corner of red_hz, 6 finite ASDs"),
+    ({"red_hz": (0.1, 1.0), "red_asd": ((1e-9,) * 6, (1e-9,) * 2)}, "red_asd .*: allowed, per corner of red_hz"),
+    ({"red_hz": ("fast",), "red_asd": ((1e-9,) * 6,)}, "red_hz .*: allowed corner frequencies > 0 Hz"),
+])
+def test_bad_readout_noise_arguments_are_refused_by_name(kw, match):
+    with pytest.raises(ParameterError, match=match):
+        synthesize("single", {}, duration=10.0, fs=2.0, **kw)

@@ -245,7 +245,8 @@ def _local_cluster(n, env, say):
     from distributed import Client, LocalCluster
     # (each worker holds only the record it runs: records take minutes, so the last ones go to
     # whichever worker frees first instead of waiting in another's queue)
-    with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}), \
+    with dask.config.set({"distributed.scheduler.worker-saturation": 1.0,
+                          "distributed.worker.profile.enabled": False}), \
             LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                          silence_logs=40, env=env) as cluster, Client(cluster) as client:
         say(f"Dask LocalCluster of {n} worker(s), dashboard {client.dashboard_link}")
@@ -679,11 +680,16 @@ def joint_fit(patterns, shared, opts: Options = Options(), effects=(), run=None,
 
 # -- 3. the parametric bootstrap of a diagnosis ----------------------------------------------------
 def _model_spec(pb, fit, base) -> dict:
-    """What a synthetic record of the fitted model ``fit`` needs (white noise: its fitted levels;
-    the held inputs zero)."""
+    """What a synthetic record of the fitted model ``fit`` needs: its fitted noise levels (the held
+    inputs zero), the drifts' and the readout noise states' where the model has them."""
+    red_hz = list(pb.noise_spec.red_hz)
     return {"effects": list(fit.effects), "params": {**pb.overrides, **{n: float(fit.parameters[n]) for n in fit.names}},
             "force_asd": [float(fit.levels.get(f"force_{i}", 0.0)) for i in INPUTS],
-            "sensor_asd": [float(fit.levels.get(f"sensor_{c}", 1e-9)) for c in OUTPUTS], "base": list(base)}
+            "sensor_asd": [float(fit.levels.get(f"sensor_{c}", 1e-9)) for c in OUTPUTS],
+            "drift_asd": [float(fit.levels.get(f"drift_{c}", 0.0)) for c in OUTPUTS],
+            "red_hz": red_hz,
+            "red_asd": [[float(fit.levels.get(f"red{k}_{c}", 0.0)) for c in OUTPUTS] for k in range(len(red_hz))],
+            "base": list(base)}
 
 
 def _margin(d) -> float:
@@ -702,8 +708,6 @@ def calibrate_start(path: str, opts: Options) -> dict:
     try:
         _load_effects(opts)
         m = read_measurement(path, gaps=opts.gaps)
-        if opts.noise not in ("white", ""):
-            raise CampaignError(f"--noise {opts.noise!r}: calibrate synthesizes white readout noise only: allowed white")
         d = diagnose(m, opts.model, opts.fixed, names=list(opts.candidates) or None, max_steps=opts.max_steps,
                      workers=None, noise=NoiseSpec.parse(opts.noise, m.fs, m.duration), segment_s=opts.segment_s)
     except Exception as err:  # noqa: BLE001
@@ -723,14 +727,17 @@ def bootstrap_record(spec: dict, opts: Options, duration: float, fs: float, chan
     rule's margin and every candidate's likelihood ratio."""
     from .diagnose import diagnose
     from .effects import resolve
+    from .exact import NoiseSpec
     from .synth import as_measurement, synthesize
     try:
         _load_effects(opts)
         syn = synthesize(opts.model, spec["params"], resolve(spec["effects"]), duration=duration, fs=fs, seed=seed,
-                         force_asd=tuple(spec["force_asd"]), sensor_asd=tuple(spec["sensor_asd"]))
+                         force_asd=tuple(spec["force_asd"]), sensor_asd=tuple(spec["sensor_asd"]),
+                         drift_asd=spec.get("drift_asd"), red_hz=spec.get("red_hz", ()), red_asd=spec.get("red_asd", ()))
         m = as_measurement(syn, channels, path=f"<bootstrap seed {seed}>")
         d = diagnose(m, opts.model, opts.fixed, names=list(opts.candidates) or None,
-                     max_steps=1, workers=1, base=spec["base"], segment_s=opts.segment_s)
+                     max_steps=1, workers=1, base=spec["base"], segment_s=opts.segment_s,
+                     noise=NoiseSpec.parse(opts.noise, m.fs, m.duration))
     except Exception as err:  # noqa: BLE001
         return {"failed": one_line(err), "seed": seed}
     return {"seed": seed, "margin": _margin(d), "selected": d.selected[0].name if d.selected else "",
@@ -778,8 +785,9 @@ class Calibration:
 def calibrate(path: str, n: int = 50, opts: Options = Options(), run=None, seed: int = 1000, say=None,
               quiet: bool = False) -> Calibration:
     """Diagnose ``path``, then for the model of every step (the baseline, each selected model) ``n``
-    records synthesized from it (its fitted parameters and white noise levels; seeds ``seed``,
-    ``seed + 1``, ...), each diagnosed one step on from that model."""
+    records synthesized from it (its fitted parameters and noise levels, the drifts and the red
+    readout noise of ``--noise`` included; seeds ``seed``, ``seed + 1``, ...), each diagnosed one
+    step on from that model with the same noise model."""
     from .diagnose import ALPHA
     say = say or (lambda s: None)
     if not (isinstance(n, int) and n >= 1):

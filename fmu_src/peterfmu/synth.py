@@ -8,7 +8,12 @@ sample period T is a Gaussian state increment with covariance
     Qd = int_0^T e^{A s} B W B^T e^{A^T s} ds,   W = diag(asd^2 / 2)  (two-sided PSD),
 
 obtained from one matrix exponential (Van Loan 1978). Sensor noise: white, ``sensor_asd`` per
-channel [m/sqrt(Hz) or rad/sqrt(Hz)], i.e. a standard deviation asd sqrt(fs / 2) per sample.
+channel [m/sqrt(Hz) or rad/sqrt(Hz)], i.e. a standard deviation asd sqrt(fs / 2) per sample; and
+optionally the readout noise states of the exact likelihood's model (:class:`peterfmu.kalman.Noise`),
+sampled as that model has them: a random-walk drift per channel (increments of variance
+a^2 T / 2, a the one-sided ASD of its rate), and Ornstein-Uhlenbeck noise at corners f_c (per
+sample x' = e^{-w_c T} x + a step of variance s (1 - e^{-2 w_c T}), stationary variance
+s = a^2 w_c / 4 for PSD a^2 / (1 + (f / f_c)^2), the start drawn from it).
 """
 from __future__ import annotations
 
@@ -99,17 +104,74 @@ def process_noise(A, G, W, T):
     return 0.5 * (Q + Q.T)
 
 
+def check_readout(drift_asd, red_hz, red_asd):
+    """The readout-noise arguments of :func:`synthesize` as arrays (drift (6,), corners (k,), levels
+    (k, 6)), or a :class:`ParameterError` naming the one out of range."""
+    def array(value, shape=None):
+        try:
+            a = np.asarray(value, float)
+            return a.reshape(shape) if shape is not None else a
+        except (TypeError, ValueError):
+            return None
+
+    drift = np.zeros(6) if drift_asd is None else array(drift_asd)
+    if drift is None or drift.shape != (6,) or not np.all(np.isfinite(drift) & (drift >= 0)):
+        raise ParameterError(f"drift_asd {drift_asd!r}: allowed 6 finite ASDs >= 0 ({', '.join(OUTPUTS)})")
+    corners = array(red_hz, -1)
+    if corners is None or not np.all(np.isfinite(corners) & (corners > 0)):
+        raise ParameterError(f"red_hz {red_hz!r}: allowed corner frequencies > 0 Hz")
+    levels = array(red_asd, (len(corners), -1)) if len(corners) else np.zeros((0, 6))
+    if levels is None or levels.shape != (len(corners), 6) or not np.all(np.isfinite(levels) & (levels >= 0)):
+        raise ParameterError(f"red_asd {red_asd!r}: allowed, per corner of red_hz, 6 finite ASDs >= 0")
+    return drift, corners, levels
+
+
+def readout_noise(n, fs, seed, drift, corners, levels) -> np.ndarray:
+    """(n, 6) samples of the drifts and the Ornstein-Uhlenbeck readout noise (module docstring), from
+    their own stream of ``seed`` (the white noise of a record is the same with or without them)."""
+    out = np.zeros((n, 6))
+    rng = np.random.default_rng([seed, 1])
+    T = 1.0 / fs
+    for j in range(6):
+        if drift[j] > 0:
+            out[:, j] += np.cumsum(rng.standard_normal(n)) * (drift[j] * np.sqrt(T / 2.0))
+    from scipy.signal import lfilter
+    for fc, row in zip(corners, levels):
+        wc = 2.0 * np.pi * fc
+        a = np.exp(-wc * T)
+        for j in range(6):
+            if row[j] > 0:
+                stat = row[j] ** 2 * wc / 4.0
+                e = rng.standard_normal(n) * np.sqrt(stat * (1.0 - a * a))
+                e[0] = rng.standard_normal() * np.sqrt(stat)  # (the start from the stationary law)
+                out[:, j] += lfilter([1.0], [1.0, -a], e)
+    return out
+
+
 def synthesize(model="single", overrides=None, effects=(), duration=7200.0, fs=25.0, seed=1,
-               force_asd=DEFAULT_FORCE_ASD, sensor_asd=DEFAULT_SENSOR_ASD) -> Synthetic:
+               force_asd=DEFAULT_FORCE_ASD, sensor_asd=DEFAULT_SENSOR_ASD, drift_asd=None, red_hz=(),
+               red_asd=()) -> Synthetic:
     """Simulate ``duration`` [s] at ``fs`` [Hz] of the model with the given parameters and effects,
-    excited by white force/torque noise and observed with white sensor noise (reproducible by seed).
+    excited by white force/torque noise and observed with white sensor noise (reproducible by seed),
+    plus, where given, drifts and Ornstein-Uhlenbeck readout noise (module docstring).
+
+    Parameters
+    ----------
+    drift_asd : sequence of 6 float, optional
+        One-sided ASD of each channel's drift rate [unit/s/sqrt(Hz)] (0: no drift).
+    red_hz : sequence of float
+        Corner frequencies [Hz] of the Ornstein-Uhlenbeck readout noise.
+    red_asd : sequence of sequences of 6 float
+        Per corner, each channel's ASD below it [unit/sqrt(Hz)].
 
     Raises
     ------
     ParameterError
-        An argument out of its range (:func:`check_arguments`) or values that make the model singular.
+        An argument out of its range (:func:`check_arguments`, :func:`check_readout`) or values that
+        make the model singular.
     """
     n = check_arguments(duration, fs, seed, force_asd, sensor_asd)
+    drift, corners, levels = check_readout(drift_asd, red_hz, red_asd)
     values = Values(model, dict(overrides or {}), extra=tuple(r for e in effects for r in e.params))
     lin = assemble(model, values, effects)
     A, B, C, _ = lin.state_space()
@@ -135,6 +197,8 @@ def synthesize(model="single", overrides=None, effects=(), duration=7200.0, fs=2
         x = phi @ x + kicks[k]
     sigma = np.asarray(sensor_asd, float) * np.sqrt(fs / 2.0)
     out = states @ C.T + rng.standard_normal((n, C.shape[0])) * sigma
+    if np.any(drift > 0) or np.any(levels > 0):
+        out += readout_noise(n, fs, seed, drift, corners, levels)
     return Synthetic(np.arange(n) * T, out, seed, dict(overrides or {}))
 
 
