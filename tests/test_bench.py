@@ -1,8 +1,6 @@
 """peterfmu bench: it reports ratios to same-run floors; it never fails on timing."""
 import json
 
-import pytest
-
 from peterfmu.cli import main
 
 

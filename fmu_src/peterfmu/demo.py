@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from .build import FMU_NAMES, build_fmus
 from .cli import _fmt_modes
 from .fmusim import measure_lines, run_fmu
