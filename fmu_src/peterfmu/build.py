@@ -19,7 +19,8 @@ from xml.etree import ElementTree
 from xml.etree.ElementTree import SubElement
 
 from .effects import resolve
-from .fmu import BUILD_CONFIG
+from .fmu import BUILD_CONFIG, base_unit
+from .parameters import ParameterError
 
 FMU_NAMES = {"single": "SinglePendulum", "double": "DoublePendulum"}
 COMPANIONS = {"Controller": "ControllerSlave", "Disturbance": "DisturbanceSlave"}
@@ -97,7 +98,13 @@ def build_fmus(out="build", models=("single", "double"), effects=(), effect_file
     """
     from pythonfmu.builder import FmuBuilder
 
-    resolve(effects, effect_files)  # fail early, with the effect's name, before building anything
+    for e in resolve(effects, effect_files):  # fail early, with the effect's name, before building anything
+        for r in e.params:
+            if r.unit != "1":
+                try:
+                    base_unit(r.unit)
+                except ParameterError as err:
+                    raise ParameterError(f"effect {e.name}, parameter {r.name}: {err}") from None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []

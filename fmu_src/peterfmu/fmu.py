@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement
 
@@ -29,14 +30,32 @@ from .statespace import Stepper
 BUILD_CONFIG = "peterfmu_build.json"
 """File in the FMU's resources folder naming the effects built in (written by ``peterfmu build``)."""
 
-# SI base-unit exponents of every unit the FMUs use (FMI 2.0 UnitDefinitions)
-_UNITS = {
-    "m": dict(m=1), "kg": dict(kg=1), "rad": dict(rad=1), "kg.m2": dict(kg=1, m=2),
-    "N.m/rad": dict(kg=1, m=2, s=-2, rad=-1), "N/m": dict(kg=1, s=-2), "m/s2": dict(m=1, s=-2),
-    "m/s": dict(m=1, s=-1), "rad/s": dict(rad=1, s=-1), "N": dict(kg=1, m=1, s=-2),
-    "N.m": dict(kg=1, m=2, s=-2), "s": dict(s=1), "N.s/m": dict(kg=1, s=-1),
-    "N.m.s/rad": dict(kg=1, m=2, s=-1, rad=-1),
+UNIT_SYMBOLS = {
+    "m": dict(m=1), "kg": dict(kg=1), "s": dict(s=1), "rad": dict(rad=1), "A": dict(A=1), "K": dict(K=1),
+    "N": dict(kg=1, m=1, s=-2), "Hz": dict(s=-1), "V": dict(kg=1, m=2, s=-3, A=-1), "C": dict(s=1, A=1),
 }
+"""The symbols a unit of a parameter may be made of, in SI base-unit exponents (FMI 2.0 BaseUnit)."""
+
+
+def base_unit(unit: str) -> dict:
+    """The SI base-unit exponents of ``unit``, a product of symbols of :data:`UNIT_SYMBOLS` with
+    integer powers joined by ``.``, over at most one ``/`` (``N.m/rad``, ``kg.m2``, ``m/s2``,
+    ``rad/m``); a :class:`ParameterError` naming the unit where it is not one."""
+    parts = unit.split("/")
+    if len(parts) > 2 or not all(parts):
+        raise ParameterError(f"unit {unit!r}: allowed products of {', '.join(UNIT_SYMBOLS)} with integer powers, "
+                             "over at most one '/' (e.g. N.m/rad, kg.m2, m/s2)")
+    out: dict = {}
+    for sign, part in zip((1, -1), parts):
+        for token in part.split("."):
+            m = re.fullmatch(r"([A-Za-z]+)(-?\d+)?", token)
+            if m is None or m.group(1) not in UNIT_SYMBOLS:
+                raise ParameterError(f"unit {unit!r}: {token!r} is not one of {', '.join(UNIT_SYMBOLS)} with an "
+                                     "integer power")
+            power = sign * int(m.group(2) or 1)
+            for base, e in UNIT_SYMBOLS[m.group(1)].items():
+                out[base] = out.get(base, 0) + power * e
+    return {k: e for k, e in out.items() if e}
 
 
 _CLASSES: dict = {}
@@ -298,7 +317,7 @@ class PendulumSlave(RejectingSlave):
         unit_defs = Element("UnitDefinitions")
         for unit in sorted(used):
             u = SubElement(unit_defs, "Unit", name=unit)
-            SubElement(u, "BaseUnit", {k: str(e) for k, e in _UNITS[unit].items()})
+            SubElement(u, "BaseUnit", {k: str(e) for k, e in base_unit(unit).items()})
         children = list(root)
         pos = [i for i, c in enumerate(children) if c.tag == "CoSimulation"][0] + 1
         root.insert(pos, unit_defs)

@@ -145,8 +145,8 @@ class NativeModel:
 
 def _unit_definitions(units) -> str:
     """UnitDefinitions content (FMI 2.0 and 3.0 alike) for the unit names used."""
-    from .fmu import _UNITS
-    return "".join(f'<Unit name="{u}"><BaseUnit ' + " ".join(f'{b}="{e}"' for b, e in _UNITS[u].items())
+    from .fmu import base_unit
+    return "".join(f'<Unit name="{u}"><BaseUnit ' + " ".join(f'{b}="{e}"' for b, e in base_unit(u).items())
                    + "/></Unit>" for u in sorted(units) if u != "1")
 
 
