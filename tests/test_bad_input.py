@@ -282,3 +282,21 @@ def test_a_mode_no_channel_sees_leaves_the_likelihood_finite_and_unchanged():
     assert np.isfinite(a) and b == pytest.approx(a, rel=1e-9)
     fit = pb.fit()
     assert fit.converged and np.isfinite(fit.loglike)
+
+
+# -- build ---------------------------------------------------------------------------------
+def test_a_native_build_of_an_effect_without_c_code_is_refused_before_anything_is_built(tmp_path, capsys):
+    """``build --native --effect lever_coupling``: the C model implements sensor_crosstalk only; the
+    command says so by name and writes no FMU at all (not the pythonfmu ones first)."""
+    out = tmp_path / "out"
+    assert main(["build", "--out", str(out), "--models", "single", "--effect", "lever_coupling", "--native"]) == 2
+    _one_line_error(capsys, "--native: effect 'lever_coupling' has no native implementation: allowed sensor_crosstalk")
+    assert not out.exists() or not any(out.rglob("*.fmu"))
+
+
+def test_a_build_with_an_effect_writes_its_fmus(tmp_path, capsys):
+    """``build --effect lever_coupling`` (its parameters in rad/m, a unit built from SI symbols)
+    writes the FMU, with no traceback."""
+    out = tmp_path / "out"
+    assert main(["build", "--out", str(out), "--models", "single", "--effect", "lever_coupling"]) == 0
+    assert (out / "SinglePendulum.fmu").is_file() and "Traceback" not in capsys.readouterr().err

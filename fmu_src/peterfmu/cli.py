@@ -110,6 +110,12 @@ def cmd_build(args) -> int:
 
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise UserError(f"--out {args.out!r} is an existing file: allowed a folder (created if missing)")
+    if args.native:  # (refused before anything is built)
+        from .native import check_native
+        try:
+            check_native(args.effect or ())
+        except ValueError as err:
+            raise UserError(f"--native: {err}") from None
 
     for f in build_fmus(args.out, models=args.models, effects=args.effect or (), effect_files=args.effect_file or ()):
         print(f"wrote {f}")
