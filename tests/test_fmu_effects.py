@@ -83,3 +83,45 @@ class OddUnit(Effect):
     with pytest.raises(ParameterError, match="effect odd_unit, parameter odd_k: unit 'furlong'"):
         build_fmus(out, models=("single",), effects=("odd_unit",), effect_files=(str(f),), companions=False)
     assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.parametrize("kind", ["pythonfmu", "native FMI 2.0", "native FMI 3.0"])
+def test_fmus_built_with_start_values_start_there_and_ring_at_their_lines(kind, tmp_path):
+    """``build --set kappa_b=400 --set l_c=0.7`` (l_c derived from l0 + l1 by default): the
+    modelDescription's starts are those values, and an fmpy run that sets no parameter rings at the
+    model's lines for them (torsion, swing, bounce of the eigenproblem at kappa_b = 400 N/m, l_c =
+    0.7 m: the bounce at 9.78 Hz instead of 8.46 Hz), to 1e-8 relative as the table's FMUs do."""
+    from peterfmu.model import assemble
+    from peterfmu.modes import normal_modes
+    from peterfmu.native import build_native, build_native3
+    start = {"kappa_b": 400.0, "l_c": 0.7}
+    if kind == "pythonfmu":
+        fmu = build_fmus(tmp_path, models=("single",), start=start, companions=False)[0]
+    elif kind == "native FMI 2.0":
+        fmu = build_native(tmp_path, models=("single",), start=start)[0]
+    else:
+        fmu = build_native3(tmp_path, models=("single",), start=start)[0]
+    assert validate_fmu(str(fmu)) == []
+    md = {v.name: v for v in read_model_description(str(fmu)).modelVariables}
+    assert float(md["kappa_b"].start) == 400.0 and float(md["l_c"].start) == 0.7
+    from peterfmu.fmusim import measure_lines
+    t, y = run_fmu(fmu, START, stop_time=2000.0, step=0.04)
+    f = np.array([m.frequency_hz for m in normal_modes(assemble("single", start))])
+    assert f[3] == pytest.approx(8.46 * np.sqrt(400.0 / 299.6), rel=2e-3)
+    chk = measure_lines(y, 25.0, [f[0], f[1], f[3]])
+    assert chk.relative_residual < 1e-9
+    assert np.max(np.abs(chk.relative_error)) < 1e-8
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--set", "bogus=1"], "parameter 'bogus' is unknown for the single model"),
+    (["--set", "kappa_b=-1"], "kappa_b"),
+    (["--models", "single", "--set", "kappa_a=1e-6"], "parameter 'kappa_a' is unknown for the single model"),
+])
+def test_a_bad_start_value_is_refused_by_name_before_building(argv, match, tmp_path, capsys):
+    from peterfmu.cli import main
+    out = tmp_path / "out"
+    assert main(["build", "--out", str(out), "--models", "single", *argv[argv[0] == "--models" and 2 or 0:]]) == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err, err
+    assert not out.exists() or not any(out.rglob("*.fmu"))

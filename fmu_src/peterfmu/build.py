@@ -76,7 +76,29 @@ def _slave_script(name: str, module: str, base: str, attrs: dict) -> str:
     return _LOADER.format(name=name, module=module, base=base, attrs=repr(attrs))
 
 
-def build_fmus(out="build", models=("single", "double"), effects=(), effect_files=(), companions=True) -> list[Path]:
+def start_values(model: str, effects, start: dict) -> dict:
+    """The values of ``start`` that are ``model``'s (its table rows and its effects' parameters),
+    checked against their ranges and together (:class:`peterfmu.parameters.Values`)."""
+    from .parameters import Values, table
+    extra = tuple(r for e in effects for r in e.params)
+    names = {p.name for p in table(model)} | {r.name for r in extra}
+    mine = {k: v for k, v in start.items() if k in names}
+    Values(model, mine, extra=extra)
+    return mine
+
+
+def check_start(models, effects, start: dict) -> None:
+    """A :class:`ParameterError` naming a start value that is no parameter of any of ``models``."""
+    from .parameters import table
+    known = {p.name for m in models for p in table(m)} | {r.name for e in effects for r in e.params}
+    for name in start:
+        if name not in known:
+            raise ParameterError(f"--set {name}: not a parameter of {', '.join(FMU_NAMES[m] for m in models)} "
+                                 "(the table's rows and the effects built in)")
+
+
+def build_fmus(out="build", models=("single", "double"), effects=(), effect_files=(), companions=True,
+               start=None) -> list[Path]:
     """Write one FMU per model into ``out``.
 
     Parameters
@@ -90,6 +112,9 @@ def build_fmus(out="build", models=("single", "double"), effects=(), effect_file
         User effect modules (copied into the FMU).
     companions : bool
         Also write Controller.fmu and Disturbance.fmu, and the closed-loop SSP files.
+    start : dict, optional
+        Start values of parameters (``--set``): each FMU's own, in its modelDescription and its
+        state at instantiation (a derived default such as ``l_c`` then starts at the value given).
 
     Returns
     -------
@@ -98,13 +123,17 @@ def build_fmus(out="build", models=("single", "double"), effects=(), effect_file
     """
     from pythonfmu.builder import FmuBuilder
 
-    for e in resolve(effects, effect_files):  # fail early, with the effect's name, before building anything
+    resolved = resolve(effects, effect_files)
+    for e in resolved:  # fail early, with the effect's name, before building anything
         for r in e.params:
             if r.unit != "1":
                 try:
                     base_unit(r.unit)
                 except ParameterError as err:
                     raise ParameterError(f"effect {e.name}, parameter {r.name}: {err}") from None
+    start = dict(start or {})
+    check_start(models, resolved, start)
+    per_model = {m: start_values(m, resolved, start) for m in models}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -118,7 +147,8 @@ def build_fmus(out="build", models=("single", "double"), effects=(), effect_file
             extra.append(tmp / Path(f).name)
         config = tmp / BUILD_CONFIG
         config.write_text(json.dumps({"effects": list(effects),
-                                      "effect_files": [Path(f).name for f in effect_files]}, indent=1))
+                                      "effect_files": [Path(f).name for f in effect_files],
+                                      "start": per_model}, indent=1))
         jobs = [(FMU_NAMES[m], "fmu", "PendulumSlave", {"MODEL": m}) for m in models]
         if companions:
             jobs += [(name, "companions", base, {}) for name, base in COMPANIONS.items()]

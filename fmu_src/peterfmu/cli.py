@@ -102,6 +102,27 @@ def cmd_params(args) -> int:
     return 0
 
 
+def _build_start(args) -> dict:
+    """``build --set``: each NAME=VALUE read against the first model built that has NAME (the
+    table's rows and the effects' parameters; build_fmus then checks each model's values)."""
+    from .effects import resolve
+    extra = tuple(r for e in resolve(args.effect or (), args.effect_file or ()) for r in e.params)
+    out = {}
+    for text in args.set or []:
+        err = None
+        for model in args.models:
+            try:
+                name, value = parse_assignment(text, model, extra)
+                out[name] = value
+                err = None
+                break
+            except ParameterError as e:
+                err = err or e
+        if err is not None:
+            raise err
+    return out
+
+
 def cmd_build(args) -> int:
     """Build the FMUs into --out."""
     from pathlib import Path
@@ -116,16 +137,19 @@ def cmd_build(args) -> int:
             check_native(args.effect or ())
         except ValueError as err:
             raise UserError(f"--native: {err}") from None
+    start = _build_start(args)
 
-    for f in build_fmus(args.out, models=args.models, effects=args.effect or (), effect_files=args.effect_file or ()):
+    for f in build_fmus(args.out, models=args.models, effects=args.effect or (), effect_files=args.effect_file or (),
+                        start=start):
         print(f"wrote {f}")
     if args.native:
         from .effects import resolve
         from .native import build_native, build_native3
         try:
             effects = resolve(args.effect or ())
-            native = build_native(Path(args.out) / "native", models=args.models, effects=effects)
-            native += build_native3(Path(args.out) / "native" / "fmi3", models=args.models, effects=effects)
+            native = build_native(Path(args.out) / "native", models=args.models, effects=effects, start=start)
+            native += build_native3(Path(args.out) / "native" / "fmi3", models=args.models, effects=effects,
+                                    start=start)
         except ValueError as err:
             raise UserError(str(err)) from None
         for f in native:
@@ -531,6 +555,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", nargs="+", choices=("single", "double"), default=["single", "double"])
     p.add_argument("--effect", action="append", help="effect built into the FMUs (repeatable)")
     p.add_argument("--effect-file", action="append", help="a Python file defining an Effect subclass")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="start value of a parameter in the FMUs built (repeatable), e.g. --set kappa_t=2.2e-8")
     p.add_argument("--native", action="store_true",
                    help="also compile native C FMUs into OUT/native/ (FMI 2.0 ME+CS) and OUT/native/fmi3/ (FMI 3.0 CS)")
     p.set_defaults(func=cmd_build)

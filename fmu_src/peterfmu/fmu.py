@@ -126,9 +126,11 @@ class PendulumSlave(RejectingSlave):
         self._effects = resolve(config.get("effects", []), config.get("effect_files", []),
                                 base=Path(self.resources) if self.resources else None)
         self._rows = table(self.MODEL) + [r for e in self._effects for r in e.params]
-        defaults = Values(self.MODEL, {}, extra=tuple(r for e in self._effects for r in e.params)).values
+        start = dict(config.get("start", {}).get(self.MODEL, {}))  # (build --set)
+        defaults = Values(self.MODEL, start, extra=tuple(r for e in self._effects for r in e.params)).values
         for p in self._rows:
-            setattr(self, p.name, 0.0 if p.derived else _start_of(p, defaults))  # 0: follows (derived_note)
+            follows = p.derived and p.name not in start
+            setattr(self, p.name, 0.0 if follows else _start_of(p, defaults))  # 0: follows (derived_note)
             var_cls = Boolean if p.kind == "bool" else Real
             self.register_variable(var_cls(
                 p.name, causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed,
@@ -311,8 +313,8 @@ class PendulumSlave(RejectingSlave):
             if row is not None:
                 real.set("min", f"{row.lower:.16g}")
                 real.set("max", f"{row.upper:.16g}")
-                if row.derived:  # the getter reads the value in use; the start is "follow" (derived_note)
-                    real.set("start", "0.0")
+                if row.derived and getattr(self, row.name) == 0.0:  # the getter reads the value in use;
+                    real.set("start", "0.0")                          # the start is "follow" (derived_note)
         # UnitDefinitions come right after the CoSimulation element (FMI 2.0 schema order)
         unit_defs = Element("UnitDefinitions")
         for unit in sorted(used):
