@@ -639,8 +639,8 @@ _SCRATCH = threading.local()
 
 
 def _scratch(N: int, p: int) -> np.ndarray:
-    """An (N, p) work array for the C loop, kept per thread: a fresh one of a long record costs its
-    pages' first touch (a 2 h record at 25 Hz: 8.6 MB, a fifth of the loop's time)."""
+    """An (N, p) work array for the C loop, kept per thread: a fresh one for every evaluation of a
+    long record would have its pages touched for the first time, and zeroed, each time."""
     buf = getattr(_SCRATCH, "lvbuf", None)
     if buf is None or buf.shape != (N, p):
         buf = _SCRATCH.lvbuf = np.empty((N, p))
