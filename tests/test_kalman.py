@@ -1,6 +1,8 @@
 """The exact likelihood (peterfmu.kalman): the diffuse Kalman filter equals the dense Gaussian
 density of the record; its C loop equals its numpy reference; its parts (Q_d in closed form, the
 Riccati solution by doubling) equal their definitions."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
@@ -135,11 +137,12 @@ def test_a_records_means_summed_once_give_the_loops_own_likelihood_to_the_bit(mo
     y[2000, 3] = np.nan
     rr = kalman.runs(y)
     assert rr.means is not None and np.isfinite(rr.means).all()
-    once, each = kalman.loglike(y, sys, record_runs=rr), kalman.loglike(y, sys)
+    own = replace(rr, means=None)  # (without the means the loop sums its centre itself)
+    once, each = kalman.loglike(y, sys, record_runs=rr), kalman.loglike(y, sys, record_runs=own)
     assert (once.value, once.quadratic, once.logdet) == (each.value, each.quadratic, each.logdet)
     assert np.array_equal(once.offsets, each.offsets)
     kept = kalman.loglike(y, sys, keep=True, record_runs=rr)
-    assert np.array_equal(kept.terms, kalman.loglike(y, sys, keep=True).terms, equal_nan=True)
+    assert np.array_equal(kept.terms, kalman.loglike(y, sys, keep=True, record_runs=own).terms, equal_nan=True)
 
 
 @pytest.mark.parametrize("model", ["single", "double"])

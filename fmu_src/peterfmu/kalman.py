@@ -625,14 +625,18 @@ def loglike(y, sys: Discrete, keep: bool = False, steady: bool = True, record_ru
     innov = np.empty((N, p)) if keep else None
     terms = np.empty(N) if keep else None
     lvbuf = _scratch(N, p) if steady else None  # the steady stretches' innovations (the augmented columns' sums)
+    rr = record_runs if record_runs is not None else runs(y)
     centred = constant_channels(sys).astype(np.intc)
-    given = None  # (the record's channel means, summed once, where the caller has its runs)
-    if record_runs is not None and record_runs.means is not None:
-        given = np.where(centred != 0, record_runs.means, 0.0)
-    status, out, beta, centre = _call(f, y, sys, pinf, lvbuf, centred, innov=innov, terms=terms, centre=given)
+    status, out, beta, centre = _call(f, y, sys, pinf, lvbuf, centred, innov=innov, terms=terms,
+                                      centre=_centre_of(rr, centred))
     _raise_status(status, N, p, d)
-    ell = known_start_logdet(sys, record_runs if record_runs is not None else runs(y))
-    return _loglik(out, sys, beta, centre, ell, innov, terms)
+    return _loglik(out, sys, beta, centre, known_start_logdet(sys, rr), innov, terms)
+
+
+def _centre_of(rr: Runs, centred) -> np.ndarray | None:
+    """The centre the C loop takes the ``centred`` channels about: the record's means as
+    :func:`runs` summed them (the loop's own sums, so it need not sum them again), or None."""
+    return None if rr.means is None else np.where(centred != 0, rr.means, 0.0)
 
 
 _SCRATCH = threading.local()
@@ -818,12 +822,12 @@ def gradient(y, system, x, h, bounds=None, always: bool = False, threads: int = 
     astore = np.empty((N, n))
     lvbuf = np.empty((N, p))  # (the recorded run's; a frozen run neither reads nor writes it)
     pinf0 = np.ascontiguousarray(riccati(sys0.A, sys0.Q, sys0.C, sys0.R), float)
+    rr = record_runs if record_runs is not None else runs(y)
     status, out, beta, centre = _call(f, y, sys0, pinf0, lvbuf, centred, mode=1, sched=sched, stats=stats,
-                                      astore=astore)
+                                      astore=astore, centre=_centre_of(rr, centred))
     if status == -4:
         return None
     _raise_status(status, N, p, d)
-    rr = record_runs if record_runs is not None else runs(y)
     value = _loglik(out, sys0, beta, centre, known_start_logdet(sys0, rr))
     nst = int(sched[2])
     if nst == 0:

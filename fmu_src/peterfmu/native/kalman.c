@@ -694,18 +694,25 @@ static int end_stretch(int mode, int p, int n, long k, long *ist, long maxst, lo
     return 0;
 }
 
-/* each channel's mean over its finite samples (0 where it has none): the centre pf_kalman takes
- * a centred channel about, by the same sum, once per record (centre_given) */
-int pf_means(int N, int p, const double *y, double *mean)
+/* the mean over its finite samples (0 where it has none) of each channel j with centred[j]
+ * (centred NULL: every channel), 0 for the others; p <= 64 */
+static void channel_means(long N, int p, const double *y, const int *centred, double *mean)
 {
     double t[64];
     long cnt[64];
-    if (p > 64) return -1;
     for (int j = 0; j < p; j++) { t[j] = 0.0; cnt[j] = 0; }
-    for (long k = 0; k < N; k++)  /* (sample by sample: each channel's sum in the same order as pf_kalman's) */
+    for (long k = 0; k < N; k++)  /* (sample by sample: each channel's sum over k in order) */
         for (int j = 0; j < p; j++)
-            if (isfinite(y[(size_t)k * p + j])) { t[j] += y[(size_t)k * p + j]; cnt[j]++; }
+            if ((!centred || centred[j]) && isfinite(y[(size_t)k * p + j])) { t[j] += y[(size_t)k * p + j]; cnt[j]++; }
     for (int j = 0; j < p; j++) mean[j] = cnt[j] ? t[j] / (double)cnt[j] : 0.0;
+}
+
+/* each channel's mean over its finite samples: the centre pf_kalman takes a centred channel
+ * about, summed once per record (centre_given) */
+int pf_means(int N, int p, const double *y, double *mean)
+{
+    if (p > 64) return -1;
+    channel_means(N, p, y, NULL, mean);
     return 0;
 }
 
@@ -754,13 +761,9 @@ WIDE int pf_kalman(int N, int p, int n, int d, int d1, const double *y, const do
      * their mean: log L is unchanged (it is invariant to y + X b), and the innovations with beta at
      * zero stay near the noise instead of carrying the offset, whose regression would cancel digits
      * of their sum (an offset of 100 noise sigmas: 1e-5 of log L lost) */
-    for (int j = 0; j < p && mode != 2 && !centre_given; j++) {  /* (a frozen run: the recorded run's centre, given) */
-        double t = 0.0;
-        long cnt = 0;
-        if (centred && centred[j])
-            for (long k = 0; k < N; k++)
-                if (isfinite(y[(size_t)k * p + j])) { t += y[(size_t)k * p + j]; cnt++; }
-        centre[j] = cnt ? t / (double)cnt : 0.0;
+    if (mode != 2 && !centre_given) {  /* (a frozen run: the recorded run's centre, given) */
+        if (centred) channel_means(N, p, y, centred, centre);
+        else memset(centre, 0, sizeof(double) * p);
     }
     memcpy(Am, X0, sizeof(double) * n * dd);
     memcpy(P, P0, sizeof(double) * n * n);
