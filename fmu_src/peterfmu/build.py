@@ -76,25 +76,22 @@ def _slave_script(name: str, module: str, base: str, attrs: dict) -> str:
     return _LOADER.format(name=name, module=module, base=base, attrs=repr(attrs))
 
 
-def start_values(model: str, effects, start: dict) -> dict:
-    """The values of ``start`` that are ``model``'s (its table rows and its effects' parameters),
-    checked against their ranges and together (:class:`peterfmu.parameters.Values`)."""
+def start_values(models, effects, start: dict) -> dict:
+    """``{model: its values of start}`` for each of ``models`` (its table rows and its effects'
+    parameters), checked against their ranges and together (:class:`peterfmu.parameters.Values`); a
+    :class:`ParameterError` naming a value that is no parameter of any of them."""
     from .parameters import Values, table
     extra = tuple(r for e in effects for r in e.params)
-    names = {p.name for p in table(model)} | {r.name for r in extra}
-    mine = {k: v for k, v in start.items() if k in names}
-    Values(model, mine, extra=extra)
-    return mine
-
-
-def check_start(models, effects, start: dict) -> None:
-    """A :class:`ParameterError` naming a start value that is no parameter of any of ``models``."""
-    from .parameters import table
-    known = {p.name for m in models for p in table(m)} | {r.name for e in effects for r in e.params}
+    out = {}
+    for model in models:
+        names = {p.name for p in table(model)} | {r.name for r in extra}
+        out[model] = {k: v for k, v in start.items() if k in names}
+        Values(model, out[model], extra=extra)
     for name in start:
-        if name not in known:
+        if not any(name in mine for mine in out.values()):
             raise ParameterError(f"--set {name}: not a parameter of {', '.join(FMU_NAMES[m] for m in models)} "
                                  "(the table's rows and the effects built in)")
+    return out
 
 
 def build_fmus(out="build", models=("single", "double"), effects=(), effect_files=(), companions=True,
@@ -131,9 +128,7 @@ def build_fmus(out="build", models=("single", "double"), effects=(), effect_file
                     base_unit(r.unit)
                 except ParameterError as err:
                     raise ParameterError(f"effect {e.name}, parameter {r.name}: {err}") from None
-    start = dict(start or {})
-    check_start(models, resolved, start)
-    per_model = {m: start_values(m, resolved, start) for m in models}
+    per_model = start_values(models, resolved, dict(start or {}))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []

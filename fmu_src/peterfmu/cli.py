@@ -109,17 +109,17 @@ def _build_start(args) -> dict:
     extra = tuple(r for e in resolve(args.effect or (), args.effect_file or ()) for r in e.params)
     out = {}
     for text in args.set or []:
-        err = None
+        errors = []
         for model in args.models:
             try:
                 name, value = parse_assignment(text, model, extra)
-                out[name] = value
-                err = None
-                break
             except ParameterError as e:
-                err = err or e
-        if err is not None:
-            raise err
+                errors.append(e)
+                continue
+            out[name] = value
+            break
+        else:
+            raise errors[0]
     return out
 
 

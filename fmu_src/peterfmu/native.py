@@ -258,8 +258,9 @@ def _build(out, models, effects, fmi: int, start=None) -> list[Path]:
 
     import fmpy
 
-    from .build import FMU_NAMES
+    from .build import FMU_NAMES, start_values
 
+    per_model = start_values(models, effects, dict(start or {}))  # (checked before anything is compiled)
     wrapper, describe, platform, header_glob = _FMI[fmi]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -269,8 +270,7 @@ def _build(out, models, effects, fmi: int, start=None) -> list[Path]:
         ident = FMU_NAMES[model]
         with tempfile.TemporaryDirectory(prefix="peterfmu_native_") as tmp:
             d = Path(tmp) / "sources"
-            from .build import start_values
-            mine = start_values(model, effects, start or {})
+            mine = per_model[model]
             write_sources(d, model, effects, mine)
             (d / "bench_driver.c").unlink()
             if fmi == 2:
